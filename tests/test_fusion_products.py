@@ -53,6 +53,7 @@ from zedmap_gis.products.dsm import DSM_NODATA, rasterize_max
 from zedmap_gis.products.grid import Grid
 from zedmap_gis.products.ortho import true_ortho
 from zedmap_gis.products.preview import PREVIEW_FILES, write_previews
+from zedmap_gis.products.visibility import visibility_filter
 from zedmap_gis.runner import Runner
 from zedmap_gis.stages import StageContext
 
@@ -657,8 +658,8 @@ def test_memory_bounded_fusion() -> None:
             sizes.append(fuser.active_blocks)
         return fuser, fuser.finalize(), sizes
 
-    _, cloud_free, sizes_free = fuse(release_distance=-1.0)
-    _, cloud_bound, sizes_bound = fuse(release_distance=60.0, release_batch=32)
+    _, cloud_free, sizes_free = fuse(release_distance=-1.0, release_after=0)
+    _, cloud_bound, sizes_bound = fuse(release_distance=60.0, release_after=0, release_batch=32)
     st = cloud_bound.info
     assert st["releases"] > 0 and st["released_points"] > 0
     assert max(sizes_bound) < 0.45 * max(sizes_free)  # bounded: the unbounded grid keeps growing
@@ -671,6 +672,71 @@ def test_memory_bounded_fusion() -> None:
     assert np.isfinite(Hb).sum() >= 0.98 * np.isfinite(Hf).sum()
     both = np.isfinite(Hf) & np.isfinite(Hb)
     assert np.median(np.abs(Hf[both] - Hb[both])) < 0.01
+    # Blocks created after a release start empty (Open3D reuses erased slots uncleared): no
+    # stale surfaces from elsewhere, so no extra points and no raised cells.
+    assert np.percentile(np.abs(Hf[both] - Hb[both]), 99) < 0.05
+    assert len(cloud_bound) <= 1.03 * len(cloud_free)
+
+
+def test_stale_blocks_released_on_a_two_strip_flight() -> None:
+    """Blocks no recent map touched are released (``release_after``): the live grid stays a few
+    footprints large however far the flight goes, also when a second strip returns beside the first,
+    and the products cover the same surfaces at the same heights."""
+    out_leg = box_views(16, 12.0, 192, Similarity(), y0=-90.0)
+    back_leg = box_views(16, 12.0, 192, Similarity(), y0=-90.0)[::-1]
+    shift = np.array([25.0, 0.0, 0.0])  # second strip 25 m east: side overlap with the first
+    back = [DepthMap(frame=16 + i, depth=v.depth, confidence=v.confidence, camera=v.camera,
+                     pose=Pose(R=v.pose.R, C=v.pose.C + shift), image=v.image, cluster=16 + i, backend="truth")
+            for i, v in enumerate(back_leg)]
+    views = out_leg + back
+    registry = load_registry()
+    impl = registry.get("fuser", "tsdf").impl
+
+    def fuse(**kw: Any) -> tuple[PointCloud, list[int]]:
+        fuser = registry.create("fuser", "tsdf", impl.params_type(release_distance=-1.0, **kw), None)
+        sizes = []
+        for v in views:
+            fuser.integrate(v)
+            sizes.append(fuser.active_blocks)
+        return fuser.finalize(), sizes
+
+    cloud_free, sizes_free = fuse(release_after=0)
+    cloud_bound, sizes_bound = fuse(release_after=3, release_batch=16)
+    assert cloud_bound.info["releases"] > 0 and cloud_free.info["releases"] == 0
+    assert max(sizes_bound) < 0.4 * max(sizes_free)
+    # Flat: the second strip's live grid is no larger than the first strip's.
+    assert max(sizes_bound[16:]) <= 1.25 * max(sizes_bound[:16])
+    grid = Grid.around(cloud_free.points, 0.5)
+    Hf, _ = rasterize_max(cloud_free.points, grid)
+    Hb, _ = rasterize_max(cloud_bound.points, grid)
+    assert np.isfinite(Hb).sum() >= 0.98 * np.isfinite(Hf).sum()
+    both = np.isfinite(Hf) & np.isfinite(Hb)
+    assert np.median(np.abs(Hf[both] - Hb[both])) < 0.01
+    # Blocks created after a release start empty (Open3D reuses erased slots uncleared): no
+    # stale surfaces from elsewhere, so no extra points and no raised cells.
+    assert np.percentile(np.abs(Hf[both] - Hb[both]), 99) < 0.05
+    # (The side overlap is fused again beside the released points: more points, same surfaces.)
+
+
+@pytest.mark.parametrize("refine", ["samples", "sample", "none"])
+def test_visibility_filter_in_tiles_equals_one_pass(refine: str) -> None:
+    """Cut into tiles (bounded memory), the visibility filter keeps exactly the points one pass keeps."""
+    depth_maps = box_views(6, 12.0, 160, Similarity())
+    registry = load_registry()
+    fuser = registry.create("fuser", "tsdf", registry.get("fuser", "tsdf").impl.params_type(), None)
+    for dm in depth_maps:
+        fuser.integrate(dm)
+    cloud = fuser.finalize()
+    views = [local_view(dm, Similarity()) for dm in depth_maps]
+    tol = 0.35 * cloud.info["sdf_trunc"]
+    one, st1 = visibility_filter(cloud, views, tol, 2 * tol, refine=refine)
+    tiled, st2 = visibility_filter(cloud, views, tol, 2 * tol, refine=refine, tile_points=len(cloud) // 5 + 1)
+    assert st1["tiles"] == 1 and st2["tiles"] == 5
+    assert 0 < st1["fused_points_kept"] < len(cloud) and st1["fused_points_kept"] == st2["fused_points_kept"]
+    assert len(tiled) == len(one) > 0
+    a = one.points[np.lexsort(one.points.T)]
+    b = tiled.points[np.lexsort(tiled.points.T)]
+    np.testing.assert_allclose(a, b)
 
 
 def test_distorted_depth_integrates_at_true_positions() -> None:

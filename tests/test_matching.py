@@ -334,7 +334,7 @@ def test_build_tracks_union_find_and_consistency() -> None:
 def test_feature_store_computes_each_frame_once(tmp_path: Path) -> None:
     frames = write_crops(tmp_path, 5)
     cam = CameraModel(640, 480, 600.0, 600.0, 319.5, 239.5)
-    counter = CountingMatcher(OrbMatcher(OrbParams(max_features=800, downsample=0.5)))
+    counter = CountingMatcher(OrbMatcher(OrbParams(max_features=800, downsample=0.5, min_width=0)))
     store = FeatureStore(counter, counter.inner.params)
     tr1, pairs1, timings = match_window(store, counter, frames[0:3], cam, 1.0, min_inliers=20)
     tr2, _, _ = match_window(store, counter, frames[1:4], cam, 1.0, min_inliers=20)
@@ -364,7 +364,7 @@ def test_feature_store_computes_each_frame_once(tmp_path: Path) -> None:
 
 def test_feature_store_is_thread_safe(tmp_path: Path) -> None:
     frames = write_crops(tmp_path, 3)
-    counter = CountingMatcher(SiftMatcher(SiftParams(max_features=300, downsample=0.5)), 0.1)
+    counter = CountingMatcher(SiftMatcher(SiftParams(max_features=300, downsample=0.5, min_width=0)), 0.1)
     store = FeatureStore(counter, counter.inner.params)
     results: list[Features] = []
     errors: list[BaseException] = []
@@ -433,7 +433,7 @@ def test_feature_store_keypoints_exact_in_full_resolution(
     else:
         cv2.imwrite(str(path), img8)
     frame = Frame(path=path, name=path.name, width=w, height=h, index=0)
-    store = FeatureStore(BlobMatcher(), MatcherParams(downsample=downsample))
+    store = FeatureStore(BlobMatcher(), MatcherParams(downsample=downsample, min_width=0))
     feats = store.get(frame)
     dist, _ = cKDTree(centres).query(feats.keypoints)
     assert len(feats.keypoints) == len(centres)
@@ -477,7 +477,7 @@ def real_window(site: str, name: str, start: int | None = None) -> tuple:
     if key not in _WINDOWS:
         frames, cam = real_frames(site, start)
         cls, params = MATCHERS[name]
-        m = cls(params(downsample=DS))
+        m = cls(params(downsample=DS, min_width=0))
         store = FeatureStore(m, m.params)
         tracks, pairs, _ = match_window(store, m, frames, cam, threshold_px=1.0)
         _WINDOWS[key] = (frames, cam, store, tracks, pairs)
@@ -632,3 +632,21 @@ def test_camera_is_rescaled_to_frame_size(tmp_path: Path) -> None:
     assert pairs[(0, 1)].ok
     with pytest.raises(ValueError):
         match_window(store, m, frames, dataclasses.replace(cam_big, height=500), 1.0)
+
+
+def test_matching_width_is_clamped_between_min_and_max_width(tmp_path: Path) -> None:
+    """The paper halves ~2000 px frames; a small frame is not halved below ``min_width``, a large
+    one not matched wider than ``max_width`` (pixels)."""
+    from zedmap_gis.model import Frame
+
+    def width(frame_w: int, **kw: float) -> int:
+        params = OrbParams(**kw)
+        store = FeatureStore(OrbMatcher(params), params)
+        frame = Frame(path=tmp_path / "x.jpg", name="x.jpg", width=frame_w, height=frame_w * 3 // 4, index=0)
+        return store.matching_width(frame)
+
+    assert width(4000) == 1024                      # 0.5 x 4000 = 2000, capped at 1024
+    assert width(1800) == 1024                      # 900 raised to the 1024 floor
+    assert width(800) == 800                        # never wider than the frame itself
+    assert width(1800, min_width=0) == 900          # the paper's plain half
+    assert width(4000, max_width=0, min_width=0) == 2000

@@ -16,10 +16,12 @@ intrinsics. Low-confidence and out-of-range pixels are dropped.
 
 Memory
 ------
-Open3D's hash map grows with the mapped area. For long flights, blocks whose
-centre lies more than ``release_distance`` metres (horizontally) from the
-newest camera are extracted into a point buffer and erased from the hash
-map, so the live grid stays bounded; the cloud returned by
+Open3D's hash map grows with the mapped area. For long flights, blocks that
+none of the last ``release_after`` depth maps touched (the drone has moved
+on), and blocks whose centre lies more than ``release_distance`` metres
+(horizontally) from the newest camera, are extracted into a point buffer
+and erased from the hash map, so the live grid stays bounded by a few
+footprints whatever the flight's length or number of strips; the cloud returned by
 :meth:`TSDFFuser.finalize` holds the released points and the live ones. A
 surface re-observed after its blocks were released (e.g. by a later strip)
 is fused again from the new views only, beside the released points.
@@ -59,7 +61,8 @@ class TSDFParams(FuserParams):
     grows when needed); ``release_distance`` metres: blocks farther than this
     horizontally from the newest camera are extracted and freed (0 = auto:
     ``release_depths`` x the first map's median depth, about five footprint
-    widths; negative = never);
+    widths; negative = never); ``release_after`` maps: blocks untouched by the
+    last this many integrated maps are extracted and freed (0 = never);
     ``release_batch`` release only once at least this many blocks are far (an
     extraction scans the live grid, so releases are batched); ``device``
     Open3D's device string. ``visibility_filter`` asks the products stage to
@@ -84,6 +87,7 @@ class TSDFParams(FuserParams):
     block_count: int = 20000
     release_distance: float = 0.0
     release_depths: float = 8.0
+    release_after: int = 4
     release_batch: int = 256
     device: str = "CPU:0"
     visibility_filter: bool = True
@@ -100,8 +104,8 @@ class TSDFParams(FuserParams):
             raise ValueError("min_confidence must be between 0 and 1")
         if self.block_resolution < 2 or self.block_count < 1:
             raise ValueError("block_resolution must be >= 2 and block_count >= 1")
-        if self.release_depths <= 0 or self.release_batch < 1:
-            raise ValueError("release_depths must be > 0 and release_batch >= 1")
+        if self.release_depths <= 0 or self.release_batch < 1 or self.release_after < 0:
+            raise ValueError("release_depths must be > 0, release_batch >= 1 and release_after >= 0")
         if self.refine not in ("samples", "sample", "none"):
             raise ValueError(f"refine must be samples, sample or none, not {self.refine!r}")
         if self.support_tolerance <= 0 or self.free_space_tolerance <= 0:
@@ -188,6 +192,8 @@ class TSDFFuser:
         self.release_distance: float | None = None  # metres; None = never
         self._grids: dict[tuple[Any, ...], _PinholeGrid] = {}
         self._released: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._final: PointCloud | None = None
+        self._touched: dict[int, int] = {}  # packed block key -> index of the last map touching it
         self._released_points = 0
         self._released_blocks = 0
         self._releases = 0
@@ -278,6 +284,8 @@ class TSDFFuser:
     def integrate(self, depth: DepthMap) -> None:
         """Fuse one depth map (model frame; pixels in its frame's distorted grid)."""
         with self._lock:
+            if self._final is not None:
+                raise RuntimeError("tsdf: integrate() after finalize()")
             t0 = time.perf_counter()
             if not np.isfinite(depth.depth).any():
                 self._skipped.append({"frame": depth.frame, "cluster": depth.cluster, "reason": "no valid depth"})
@@ -305,17 +313,35 @@ class TSDFFuser:
             c_img = self._o3d.t.geometry.Image(o3c.Tensor(c)).to(self._device)
             mult = float(self.trunc_multiplier)
             blocks = self._vbg.compute_unique_block_coordinates(d_img, intr, extr, 1.0, dmax, mult)
+            if self._releases:
+                self._clear_new_blocks(blocks)
             self._vbg.integrate(blocks, d_img, c_img, intr, intr, extr, 1.0, dmax, mult)
             self._maps += 1
+            if self.params.release_after > 0:
+                touched = self._pack(blocks.cpu().numpy().astype(np.int64).reshape(-1, 3))
+                self._touched.update(dict.fromkeys(touched.tolist(), self._maps))
             active = int(self._vbg.hashmap().size())
             self._peak_blocks = max(self._peak_blocks, active)
-            if self.release_distance is not None:
-                self._release_far(C)
+            self._release(C)
             dt = time.perf_counter() - t0
             self._seconds += dt
             self._per_map.append({"frame": depth.frame, "cluster": depth.cluster, "pixels": used,
                                   "blocks_touched": int(blocks.shape[0]), "active_blocks": self.active_blocks,
                                   "seconds": round(dt, 4)})
+
+    def _clear_new_blocks(self, blocks: Any) -> None:
+        """Zero the voxels of blocks about to be created. Open3D's hash map reuses the buffer
+        slots of erased blocks without clearing them, so a block created after a release
+        would start from another place's TSDF, weights and colours."""
+        o3c = self._o3c
+        buf, new = self._vbg.hashmap().activate(blocks)
+        if not bool(new.any()):
+            return
+        idx = buf[new].to(o3c.int64)
+        for name in ("tsdf", "weight", "color"):
+            attr = self._vbg.attribute(name)
+            shape = (int(idx.shape[0]), *[int(x) for x in attr.shape[1:]])
+            attr[idx] = o3c.Tensor.zeros(shape, attr.dtype, attr.device)
 
     @property
     def active_blocks(self) -> int:
@@ -332,27 +358,37 @@ class TSDFFuser:
         k = keys.astype(np.int64) + (1 << 20)
         return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
-    def _release_far(self, centre: np.ndarray) -> int:
-        """Extract and erase blocks farther than ``release_distance`` (xy) from ``centre``."""
+    def _release(self, centre: np.ndarray) -> int:
+        """Extract and erase the blocks that are stale (untouched by the last ``release_after``
+        maps) or farther than ``release_distance`` (xy, model metres) from ``centre``."""
+        if self.release_distance is None and self.params.release_after <= 0:
+            return 0
         keys = self._active_keys()
         if len(keys) == 0:
             return 0
         bs = self.block_size
-        centres = (keys[:, :2].astype(np.float64) + 0.5) * bs
-        dist = np.hypot(centres[:, 0] - centre[0], centres[:, 1] - centre[1])
-        far = dist > self.release_distance
+        far = np.zeros(len(keys), bool)
+        if self.release_distance is not None:
+            centres = (keys[:, :2].astype(np.float64) + 0.5) * bs
+            far |= np.hypot(centres[:, 0] - centre[0], centres[:, 1] - centre[1]) > self.release_distance
+        packed = self._pack(keys)
+        if self.params.release_after > 0:
+            last = np.fromiter((self._touched.get(k, 0) for k in packed.tolist()), np.int64, len(packed))
+            far |= last <= self._maps - self.params.release_after
         n_far = int(far.sum())
         if n_far < max(1, self.params.release_batch):
             return 0
         pts, cols, nrm = self._extract()
         if len(pts):
             pkeys = np.floor(pts / bs).astype(np.int64)
-            sel = np.isin(self._pack(pkeys), self._pack(keys[far]))
+            sel = np.isin(self._pack(pkeys), packed[far])
             if sel.any():
                 self._released.append((pts[sel], cols[sel], nrm[sel]))
                 self._released_points += int(sel.sum())
         o3c = self._o3c
         self._vbg.hashmap().erase(o3c.Tensor(keys[far].astype(np.int32)).to(self._device))
+        for k in packed[far].tolist():
+            self._touched.pop(k, None)
         self._released_blocks += n_far
         self._releases += 1
         self._log("fusion_release", blocks=n_far, active_blocks=self.active_blocks,
@@ -405,6 +441,7 @@ class TSDFFuser:
             "active_blocks": self.active_blocks,
             "peak_active_blocks": self._peak_blocks,
             "release_distance": self.release_distance,
+            "release_after": self.params.release_after,
             "releases": self._releases,
             "released_blocks": self._released_blocks,
             "released_points": self._released_points,
@@ -425,9 +462,16 @@ class TSDFFuser:
             return self._cloud()
 
     def finalize(self) -> PointCloud:
-        """The final fused cloud (model frame, float64 metres, RGB, normals, ``info``)."""
+        """The final fused cloud (model frame, float64 metres, RGB, normals, ``info``).
+
+        The voxel grid and the released-point buffer are freed: the cloud is
+        all that is left (asking again returns the same cloud)."""
         with self._lock:
+            if self._final is not None:
+                return self._final
             cloud = self._cloud()
+            self._final = cloud
+            self._vbg, self._released, self._touched = None, [], {}
             self._log("fusion_done", points=len(cloud.points), maps=self._maps,
                       voxel_size=self.voxel_size, peak_active_blocks=self._peak_blocks,
                       released_blocks=self._released_blocks)

@@ -22,6 +22,7 @@ STAGE_FLAGS = (
     ("--features", "matcher", "max_features", int, "features per frame"),
     ("--match-scale", "matcher", "downsample", float, "scale of the image used for features (0.5 = half)"),
     ("--match-width", "matcher", "max_width", int, "cap on the width of the image used for features (pixels)"),
+    ("--match-min-width", "matcher", "min_width", int, "floor on the width of the image used for features (pixels)"),
     ("--dsm-cell", "products", "dsm_cell", float, "DSM cell size in metres (0 = about 2 x GSD)"),
     ("--min-overlap", "clustering", "min_overlap", float, "footprint overlap that closes a cluster"),
     ("--crs", "input", "crs", str, "output CRS: auto (UTM zone of the first fix) or e.g. EPSG:32633"),

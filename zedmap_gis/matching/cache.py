@@ -93,8 +93,12 @@ class FeatureStore:
 
     def matching_width(self, frame: Frame) -> int:
         """Width in pixels of the matching-resolution image of ``frame``: ``downsample`` of
-        the frame, at most ``max_width`` pixels when that is set."""
+        the frame, at least ``min_width`` (or the frame's width, if smaller) and at most
+        ``max_width`` pixels when those are set."""
         w = max(1, round(frame.width * self.params.downsample))
+        floor = int(getattr(self.params, "min_width", 0) or 0)
+        if floor > 0:
+            w = max(w, min(floor, frame.width))
         cap = int(getattr(self.params, "max_width", 0) or 0)
         return min(w, cap) if cap > 0 else w
 

@@ -44,6 +44,11 @@ __all__ = [
 ]
 
 
+# Fused points per visibility-filter tile: bounds the filter's working memory (about
+# 150 bytes per point) whatever the flight's area.
+VISIBILITY_TILE_POINTS = 1_000_000
+
+
 def _noop_log(event: str, **fields: Any) -> None:
     return None
 
@@ -197,7 +202,7 @@ def build_products(
     vf = fusion.get("visibility_filter")
     if vf and summaries and len(local.points):
         local, vstats = visibility_filter(local, views, float(vf["support_tol"]) * s, float(vf["free_tol"]) * s,
-                                          refine=str(vf.get("refine", "samples")))
+                                          refine=str(vf.get("refine", "samples")), tile_points=VISIBILITY_TILE_POINTS)
         products.cloud = local
         fusion["visibility_filter"] = vstats
         fusion["points"] = len(local.points)

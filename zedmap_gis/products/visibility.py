@@ -73,23 +73,93 @@ def visibility_filter(
     free_tol: float,
     refine: str = "samples",
     chunk: int = 2_000_000,
+    tile_points: int = 0,
 ) -> tuple[PointCloud, dict[str, Any]]:
     """The filtered (and refined) cloud, local frame, and statistics (tolerances in metres).
 
-    ``views`` may be iterated once; the input cloud is not modified.
+    A point's verdict depends on the point and the views only, so the cloud
+    can be processed in tiles: with ``tile_points`` > 0, the points are cut
+    along x into tiles of at most that many, each tile meets only the views
+    whose ground extent overlaps it, and the samples are de-duplicated across
+    tiles, so the working memory stays bounded by a tile whatever the
+    flight's area. ``views`` must then be iterable several times (a list, or
+    the products' view store); with ``tile_points`` 0 it may be iterated
+    once. The input cloud is not modified.
     """
     if refine not in REFINE_MODES:
         raise ValueError(f"refine must be one of {', '.join(REFINE_MODES)}, not {refine!r}")
     pts = np.asarray(cloud.points, dtype=np.float64)
+    normals = cloud.normals if cloud.normals is not None and len(cloud.normals) == len(pts) else None
+    colors = cloud.colors if cloud.colors is not None and len(cloud.colors) == len(pts) else None
+    if tile_points <= 0 or len(pts) <= tile_points:
+        tiles = [np.arange(len(pts))]
+    else:
+        order = np.argsort(pts[:, 0], kind="stable")
+        tiles = [np.sort(order[s:s + tile_points]) for s in range(0, len(order), tile_points)]
+    parts, keys = [], []
+    totals = {"points_supported": 0, "free_space_violations": 0, "fused_points_kept": 0}
+    n_views = 0
+    extents: dict[int, tuple[float, float, float, float] | None] = {}
+    for idx in tiles:
+        sub = pts[idx]
+        bbox = (sub[:, 0].min(), sub[:, 1].min(), sub[:, 0].max(), sub[:, 1].max()) if len(sub) else None
+        xyz, rgb, nrm, key, counts, n_seen = _filter_tile(
+            sub, None if colors is None else colors[idx], None if normals is None else normals[idx],
+            views, bbox, extents, support_tol, free_tol, refine, chunk)
+        parts.append((xyz, rgb, nrm))
+        keys.append(key)
+        n_views = max(n_views, n_seen)
+        for k in totals:
+            totals[k] += counts[k]
+    xyz = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3))
+    rgb = None if any(p[1] is None for p in parts) or not parts else np.concatenate([p[1] for p in parts])
+    nrm = None if any(p[2] is None for p in parts) or not parts else np.concatenate([p[2] for p in parts])
+    key = np.concatenate(keys) if keys else np.zeros(0, np.int64)
+    if refine != "none" and len(tiles) > 1:
+        _, first = np.unique(key, return_index=True)  # a sample supporting points in two tiles
+        first = np.sort(first)
+        xyz = xyz[first]
+        rgb = None if rgb is None else rgb[first]
+        nrm = None if nrm is None else nrm[first]
+    out = PointCloud(points=xyz, colors=rgb, normals=nrm, info=cloud.info)
+    stats = {
+        "views": n_views,
+        "points_in": len(pts),
+        **totals,
+        "points_out": len(out.points),
+        "refine": refine,
+        "tiles": len(tiles),
+        "support_tol_m": float(support_tol),
+        "free_tol_m": float(free_tol),
+    }
+    return out, stats
+
+
+def _overlaps(a: tuple[float, float, float, float] | None, b: tuple[float, float, float, float] | None,
+              pad: float = 1.0) -> bool:
+    if a is None or b is None:
+        return False
+    return a[0] - pad <= b[2] and b[0] - pad <= a[2] and a[1] - pad <= b[3] and b[1] - pad <= a[3]
+
+
+def _filter_tile(
+    pts: np.ndarray, colors: np.ndarray | None, normals: np.ndarray | None, views: Iterable[LocalView],
+    bbox: tuple[float, float, float, float] | None, extents: dict[int, Any],
+    support_tol: float, free_tol: float, refine: str, chunk: int,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray, dict[str, int], int]:
+    """One tile of points against the views that overlap it: output points, colours, normals,
+    sample keys (view pixel ids; fused-point indices for ``"none"``), counts and views used."""
     st = _State.new(pts)
     order = np.argsort(pts[:, 0], kind="stable") if len(pts) else np.zeros(0, np.int64)
     xs = pts[order, 0]
     n_views = 0
     key_base = 0
-    for view in views:
-        ext = view_extent(view)
+    for i, view in enumerate(views):
         h, w = view.depth.shape
-        if ext is not None:
+        if i not in extents:
+            extents[i] = view_extent(view)
+        ext = extents[i]
+        if ext is not None and _overlaps(ext, bbox):
             n_views += 1
             pad = 1.0
             lo, hi = np.searchsorted(xs, ext[0] - pad), np.searchsorted(xs, ext[2] + pad, side="right")
@@ -100,44 +170,33 @@ def visibility_filter(
                 _test_view(pts[idx], idx, view, support_tol, free_tol, st, key_base, refine)
         key_base += h * w
     keep = st.supported & ~st.violated
-    normals = cloud.normals if cloud.normals is not None and len(cloud.normals) == len(pts) else None
+    counts = {"points_supported": int(st.supported.sum()), "free_space_violations": int(st.violated.sum()),
+              "fused_points_kept": int(keep.sum())}
     if refine == "none":
-        out = PointCloud(points=pts[keep], colors=None if cloud.colors is None else cloud.colors[keep],
-                         normals=None if normals is None else normals[keep], info=cloud.info)
-    elif refine == "sample":
+        sel = np.nonzero(keep)[0]
+        return (pts[sel], None if colors is None else colors[sel], None if normals is None else normals[sel],
+                sel.astype(np.int64), counts, n_views)
+    if refine == "sample":
         kept = np.nonzero(keep)[0]
         _, first = np.unique(st.best_key[kept], return_index=True)
         sel = np.sort(kept[first])
-        out = PointCloud(points=st.best_pt[sel], colors=st.best_rgb[sel],
-                         normals=None if normals is None else normals[sel], info=cloud.info)
+        return (st.best_pt[sel], st.best_rgb[sel], None if normals is None else normals[sel],
+                st.best_key[sel], counts, n_views)
+    if st.samples:
+        src = np.concatenate([s[0] for s in st.samples])
+        key = np.concatenate([s[1] for s in st.samples])
+        xyz = np.concatenate([s[2] for s in st.samples])
+        rgb = np.concatenate([s[3] for s in st.samples])
+        st.samples.clear()
+        ok = keep[src]
+        src, key, xyz, rgb = src[ok], key[ok], xyz[ok], rgb[ok]
+        _, first = np.unique(key, return_index=True)
+        first = np.sort(first)
     else:
-        if st.samples:
-            src = np.concatenate([s[0] for s in st.samples])
-            key = np.concatenate([s[1] for s in st.samples])
-            xyz = np.concatenate([s[2] for s in st.samples])
-            rgb = np.concatenate([s[3] for s in st.samples])
-            ok = keep[src]
-            src, key, xyz, rgb = src[ok], key[ok], xyz[ok], rgb[ok]
-            _, first = np.unique(key, return_index=True)
-            first = np.sort(first)
-        else:
-            src = key = np.zeros(0, np.int64)
-            xyz, rgb = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-            first = np.zeros(0, np.int64)
-        out = PointCloud(points=xyz[first], colors=rgb[first],
-                         normals=None if normals is None else normals[src[first]], info=cloud.info)
-    stats = {
-        "views": n_views,
-        "points_in": len(pts),
-        "points_supported": int(st.supported.sum()),
-        "free_space_violations": int(st.violated.sum()),
-        "fused_points_kept": int(keep.sum()),
-        "points_out": len(out.points),
-        "refine": refine,
-        "support_tol_m": float(support_tol),
-        "free_tol_m": float(free_tol),
-    }
-    return out, stats
+        src = key = np.zeros(0, np.int64)
+        xyz, rgb = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        first = np.zeros(0, np.int64)
+    return (xyz[first], rgb[first], None if normals is None else normals[src[first]], key[first], counts, n_views)
 
 
 def _test_view(
