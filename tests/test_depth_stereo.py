@@ -278,3 +278,24 @@ def test_real_toledo_agrees_with_ba_anchors(tmp_path: Path) -> None:
         assert ok.sum() >= 100
         assert np.median(rel[ok]) <= 0.02, (cluster.id, float(np.median(rel[ok])))
         assert dm.valid_fraction() >= 0.6
+
+
+def test_cpu_only_backend_never_looks_for_a_gpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``device = "auto"`` with the CPU-only stereo backend gives the CPU without importing torch;
+    a backend that can use CUDA asks torch (here a torch that must not be touched)."""
+    import sys
+
+    from zedmap_gis.depth import depth_device
+    from zedmap_gis.plugins import load_registry
+
+    class Untouchable:
+        def __getattr__(self, name: str) -> None:
+            raise AssertionError(f"torch.{name} used")
+
+    monkeypatch.setitem(sys.modules, "torch", Untouchable())
+    stereo = load_registry().get("depth_model", "stereo").impl
+    assert stereo.devices == ("cpu",)
+    assert depth_device("auto", stereo.devices) == "cpu"
+    assert depth_device("cpu", ("cpu", "cuda")) == "cpu"
+    with pytest.raises(AssertionError, match=r"torch\.cuda"):
+        depth_device("auto", ("cpu", "cuda"))

@@ -35,6 +35,15 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def depth_device(requested: str, devices: tuple[str, ...] = ("cpu", "cuda")) -> str:
+    """The device a depth model runs on: ``requested`` (auto, cpu, cuda) for a model that can
+    use ``devices``. A CPU-only model given ``"auto"`` gets ``"cpu"`` without torch being
+    imported to look for a GPU (about a second of a run on a CPU machine)."""
+    if requested == "auto" and "cuda" not in devices:
+        return "cpu"
+    return resolve_device(requested)
+
+
 def make_view(frame: Frame, camera: CameraModel, pose: Pose, width: int) -> View:
     """The frame's image at ``width`` pixels with the matching camera."""
     width = min(width, frame.width)

@@ -138,6 +138,7 @@ class Runner:
             raise ZedmapError(f"stop_after must be one of {', '.join(STOP_POINTS)}")
         self.config = config
         self.registry = registry
+        self._depth_device: str | None = None  # resolved once, at the first depth request
         self.out_dir = Path(out_dir)
         self.progress = progress or silent()
         self.stop_after = stop_after
@@ -408,13 +409,16 @@ class Runner:
             self.clusterer.heading_offset = offset
 
     def _request(self, cluster: Cluster, result: WindowResult) -> Any:
-        from .depth import build_request, resolve_device
+        from .depth import build_request, depth_device
 
         params = self.config.depth_model.params
         t = time.monotonic()
+        if self._depth_device is None:
+            impl = self.registry.get("depth_model", self.config.depth_model.name).impl
+            self._depth_device = depth_device(params.device, impl.devices)
         request = build_request(
             cluster, result, self.frames, width=params.width,
-            device=resolve_device(params.device), seed=params.seed,
+            device=self._depth_device, seed=params.seed,
         )
         self.timer.add("depth_load", time.monotonic() - t, cluster.id)
         return request

@@ -176,7 +176,10 @@ class Implementation:
     used (so that listing plugins never imports heavy optional packages).
     ``params`` is the dataclass of its parameters (deriving from the stage's
     base parameters; ``None`` means the base parameters themselves). ``requires`` names the importable modules it needs;
-    ``extra`` the pip extra that installs them.
+    ``extra`` the pip extra that installs them. ``devices`` the compute devices
+    it can run on (a depth model with ``"cuda"`` here gets the GPU when
+    ``device = "auto"`` finds one; a CPU-only one is never asked, and the
+    runner does not import torch to find out).
     """
 
     name: str
@@ -186,6 +189,7 @@ class Implementation:
     summary: str = ""
     requires: tuple[str, ...] = ()
     extra: str | None = None
+    devices: tuple[str, ...] = ("cpu",)
 
     def missing_requirements(self) -> list[str]:
         """Modules among ``requires`` that cannot be imported (not imported here)."""

@@ -30,6 +30,7 @@ def zedmap_gis_depth_models() -> list[Implementation]:
             ),
             requires=_REQUIRES,
             extra="diffusion",
+            devices=("cpu", "cuda"),
         ),
         Implementation(
             name="murre",
@@ -42,6 +43,7 @@ def zedmap_gis_depth_models() -> list[Implementation]:
             ),
             requires=_REQUIRES,
             extra="diffusion",
+            devices=("cpu", "cuda"),
         ),
         Implementation(
             name="unguided",
@@ -54,5 +56,6 @@ def zedmap_gis_depth_models() -> list[Implementation]:
             ),
             requires=_REQUIRES,
             extra="diffusion",
+            devices=("cpu", "cuda"),
         ),
     ]

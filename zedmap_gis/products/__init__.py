@@ -15,6 +15,8 @@ live previews during ``zedmap watch``.
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -45,8 +47,8 @@ __all__ = [
 
 
 # Fused points per visibility-filter tile: bounds the filter's working memory (about
-# 150 bytes per point) whatever the flight's area.
-VISIBILITY_TILE_POINTS = 1_000_000
+# 150 bytes per point, times the tiles filtered at once) whatever the flight's area.
+VISIBILITY_TILE_POINTS = 750_000
 
 
 def _noop_log(event: str, **fields: Any) -> None:
@@ -128,16 +130,19 @@ class _Views:
         self.budget = budget
         self._cache: dict[str, LocalView] = {}
         self._bytes = 0
+        self._lock = threading.Lock()  # several visibility tiles iterate at once
 
     def __iter__(self) -> Iterator[LocalView]:
         for s in self.summaries:
-            view = self._cache.get(s["path"])
+            with self._lock:
+                view = self._cache.get(s["path"])
             if view is None:
                 view = local_view(load_depth(Path(s["path"])), self.georef)
                 size = view.depth.nbytes + (view.image.nbytes if view.image is not None else 0)
-                if self._bytes + size <= self.budget:
-                    self._cache[s["path"]] = view
-                    self._bytes += size
+                with self._lock:
+                    if s["path"] not in self._cache and self._bytes + size <= self.budget:
+                        self._cache[s["path"]] = view
+                        self._bytes += size
             yield view
 
 
@@ -202,7 +207,8 @@ def build_products(
     vf = fusion.get("visibility_filter")
     if vf and summaries and len(local.points):
         local, vstats = visibility_filter(local, views, float(vf["support_tol"]) * s, float(vf["free_tol"]) * s,
-                                          refine=str(vf.get("refine", "samples")), tile_points=VISIBILITY_TILE_POINTS)
+                                          refine=str(vf.get("refine", "samples")), tile_points=VISIBILITY_TILE_POINTS,
+                                          workers=min(4, os.cpu_count() or 1))
         products.cloud = local
         fusion["visibility_filter"] = vstats
         fusion["points"] = len(local.points)

@@ -35,7 +35,6 @@ from __future__ import annotations
 import functools
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -74,6 +73,7 @@ def visibility_filter(
     refine: str = "samples",
     chunk: int = 2_000_000,
     tile_points: int = 0,
+    workers: int = 1,
 ) -> tuple[PointCloud, dict[str, Any]]:
     """The filtered (and refined) cloud, local frame, and statistics (tolerances in metres).
 
@@ -84,7 +84,9 @@ def visibility_filter(
     tiles, so the working memory stays bounded by a tile whatever the
     flight's area. ``views`` must then be iterable several times (a list, or
     the products' view store); with ``tile_points`` 0 it may be iterated
-    once. The input cloud is not modified.
+    once. ``workers`` > 1 filters that many tiles at a time in threads (NumPy
+    and OpenCV release the GIL in the heavy loops). The input cloud is not
+    modified.
     """
     if refine not in REFINE_MODES:
         raise ValueError(f"refine must be one of {', '.join(REFINE_MODES)}, not {refine!r}")
@@ -100,17 +102,28 @@ def visibility_filter(
     totals = {"points_supported": 0, "free_space_violations": 0, "fused_points_kept": 0}
     n_views = 0
     extents: dict[int, tuple[float, float, float, float] | None] = {}
-    for idx in tiles:
+
+    def run(idx: np.ndarray) -> tuple[Any, ...]:
         sub = pts[idx]
         bbox = (sub[:, 0].min(), sub[:, 1].min(), sub[:, 0].max(), sub[:, 1].max()) if len(sub) else None
-        xyz, rgb, nrm, key, counts, n_seen = _filter_tile(
+        return _filter_tile(
             sub, None if colors is None else colors[idx], None if normals is None else normals[idx],
             views, bbox, extents, support_tol, free_tol, refine, chunk)
+
+    if workers > 1 and len(tiles) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="visibility") as pool:
+            results = list(pool.map(run, tiles))
+    else:
+        results = [run(idx) for idx in tiles]
+    for xyz, rgb, nrm, key, counts, n_seen in results:
         parts.append((xyz, rgb, nrm))
         keys.append(key)
         n_views = max(n_views, n_seen)
         for k in totals:
             totals[k] += counts[k]
+    del results
     xyz = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3))
     rgb = None if any(p[1] is None for p in parts) or not parts else np.concatenate([p[1] for p in parts])
     nrm = None if any(p[2] is None for p in parts) or not parts else np.concatenate([p[2] for p in parts])
@@ -267,16 +280,20 @@ def _test_view(
     st.samples.append((gi[k], key_base + sv * w + su, _sample(view, su, sv, R, C), _colour(view, su, sv)))
 
 
-@lru_cache(maxsize=8)
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=16)
 def pixel_ray_grid(camera: CameraModel) -> np.ndarray:
-    """Undistorted rays (H, W, 3), z = 1, of every pixel centre of ``camera`` (read-only).
+    """Undistorted rays (H, W, 3), z = 1, of every pixel centre of ``camera`` (read-only, float32).
 
-    Memoised: every depth map of a flight shares one camera, and the grid is
-    asked for at every visibility test."""
-    vv, uu = np.mgrid[0:camera.height, 0:camera.width]
-    rays = camera.pixel_rays(np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64))
-    rays = rays.reshape(camera.height, camera.width, 3)
+    Memoised by camera value (16 cameras, about 10 MB each at 1024 x 768): the
+    depth maps of a window share a camera, and every tile of the visibility
+    filter asks again for every view's grid."""
+    h, w = camera.height, camera.width
+    uv = np.empty((h, w, 2))
+    uv[..., 0] = np.arange(w)[None, :]
+    uv[..., 1] = np.arange(h)[:, None]
+    rays = np.empty((h, w, 3), np.float32)
+    rays[..., :2] = camera.pixel_rays(uv.reshape(-1, 2))[:, :2].reshape(h, w, 2)
+    rays[..., 2] = 1.0
     rays.setflags(write=False)
     return rays
 
