@@ -703,7 +703,7 @@ def test_stale_blocks_released_on_a_two_strip_flight() -> None:
     cloud_free, sizes_free = fuse(release_after=0)
     cloud_bound, sizes_bound = fuse(release_after=3, release_batch=16)
     assert cloud_bound.info["releases"] > 0 and cloud_free.info["releases"] == 0
-    assert max(sizes_bound) < 0.4 * max(sizes_free)
+    assert max(sizes_bound) < 0.5 * max(sizes_free)
     # Flat: the second strip's live grid is no larger than the first strip's.
     assert max(sizes_bound[16:]) <= 1.25 * max(sizes_bound[:16])
     grid = Grid.around(cloud_free.points, 0.5)

@@ -646,7 +646,7 @@ def test_matching_width_is_clamped_between_min_and_max_width(tmp_path: Path) -> 
         return store.matching_width(frame)
 
     assert width(4000) == 1024                      # 0.5 x 4000 = 2000, capped at 1024
-    assert width(1800) == 1024                      # 900 raised to the 1024 floor
-    assert width(800) == 800                        # never wider than the frame itself
-    assert width(1800, min_width=0) == 900          # the paper's plain half
-    assert width(4000, max_width=0, min_width=0) == 2000
+    assert width(1800) == 900                       # the paper's plain half
+    assert width(1800, min_width=1024) == 1024      # 900 raised to the floor
+    assert width(800, min_width=1024) == 800        # never wider than the frame itself
+    assert width(4000, max_width=0) == 2000

@@ -60,16 +60,17 @@ class MatcherParams:
     are extracted on (0.5 = half size, as in the paper), ``max_width`` a cap on
     that copy's width in pixels (0 = none; default 1024: large frames match on a
     smaller copy), ``min_width`` a floor on it (never more than the frame's own
-    width; default 1024: the paper halves ~2000 px frames, and halving a frame
-    that is already small throws away the tie-point precision the pose chain
-    lives on); ``ratio`` Lowe's ratio-test threshold; ``grid`` cells per
+    width; 0 = none, the paper's plain half. The paper halves ~2000 px frames;
+    for frames of about 1000 px, 1024 keeps the tie-point precision the pose
+    chain lives on: on the 1024 px simulator it makes camera centres about 3x
+    more accurate, for about 2x the matching time); ``ratio`` Lowe's ratio-test threshold; ``grid`` cells per
     image side for spreading features.
     """
 
     max_features: int = 4000
     downsample: float = 0.5
     max_width: int = 1024
-    min_width: int = 1024
+    min_width: int = 0
     ratio: float = 0.8
     grid: int = 8
 

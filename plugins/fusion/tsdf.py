@@ -63,8 +63,9 @@ class TSDFParams(FuserParams):
     ``release_depths`` x the first map's median depth, about five footprint
     widths; negative = never); ``release_after`` maps: blocks untouched by the
     last this many integrated maps are extracted and freed (0 = never);
-    ``release_batch`` release only once at least this many blocks are far (an
-    extraction scans the live grid, so releases are batched); ``device``
+    ``release_batch`` release only once at least this many blocks, and at
+    least ``release_share`` of the live ones, are due (an extraction scans the
+    whole live grid, so releases are batched); ``device``
     Open3D's device string. ``visibility_filter`` asks the products stage to
     keep only fused points that a depth map supports (within
     ``support_tolerance`` x ``sdf_trunc``) and that no depth map sees through
@@ -89,6 +90,7 @@ class TSDFParams(FuserParams):
     release_depths: float = 8.0
     release_after: int = 4
     release_batch: int = 256
+    release_share: float = 0.4
     device: str = "CPU:0"
     visibility_filter: bool = True
     support_tolerance: float = 0.35
@@ -104,6 +106,8 @@ class TSDFParams(FuserParams):
             raise ValueError("min_confidence must be between 0 and 1")
         if self.block_resolution < 2 or self.block_count < 1:
             raise ValueError("block_resolution must be >= 2 and block_count >= 1")
+        if not 0.0 <= self.release_share < 1.0:
+            raise ValueError("release_share must be in [0, 1)")
         if self.release_depths <= 0 or self.release_batch < 1 or self.release_after < 0:
             raise ValueError("release_depths must be > 0, release_batch >= 1 and release_after >= 0")
         if self.refine not in ("samples", "sample", "none"):
@@ -376,7 +380,9 @@ class TSDFFuser:
             last = np.fromiter((self._touched.get(k, 0) for k in packed.tolist()), np.int64, len(packed))
             far |= last <= self._maps - self.params.release_after
         n_far = int(far.sum())
-        if n_far < max(1, self.params.release_batch):
+        # An extraction scans the whole live grid: release only once the far blocks are a
+        # good share of it, so the scans cost about as much as the final extraction.
+        if n_far < max(1, self.params.release_batch, int(self.params.release_share * len(keys))):
             return 0
         pts, cols, nrm = self._extract()
         if len(pts):
