@@ -568,3 +568,38 @@ def test_cli_evaluate_area_polygon(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["quality"]["coverage"] == 0.5
     assert main(["evaluate", str(dsm), "--area", str(tmp_path / "none.geojson")]) == 2
     assert "none.geojson" in capsys.readouterr().err
+
+
+def test_cli_evaluate_area_of_the_fused_footprints(tmp_path, capsys):
+    """``--area footprints``: coverage over the union of the footprints of the frames whose depth
+    maps were fused (cameras.geojson beside the DSM); other frames' footprints do not count."""
+    from pyproj import Transformer
+
+    z = surface_raster(40, 1.0)
+    z.data[0, :, 20:] = -9999.0  # the eastern half is empty
+    run = tmp_path / "run"
+    run.mkdir()
+    dsm = write_cog(run / "dsm.tif", z)
+    t = z.transform
+    tr = Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
+
+    def footprint(x0: float, x1: float, depth_map: bool) -> dict:
+        y0, y1 = t.f - 40, t.f
+        ring = [list(tr.transform(x, y)) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0))]
+        return {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring]},
+                "properties": {"kind": "footprint", "depth_map": depth_map}}
+
+    features = [footprint(t.c, t.c + 40, True),            # the middle frame: the whole raster
+                footprint(t.c + 20, t.c + 60, False)]      # a member frame (no depth map)
+    (run / "cameras.geojson").write_text(json.dumps({"type": "FeatureCollection", "features": features}))
+    assert main(["evaluate", str(dsm), "--area", "footprints", "--json"]) == 0
+    q = json.loads(capsys.readouterr().out)["quality"]
+    assert q["area"] == "union of the fused depth maps' ground footprints"
+    assert q["coverage"] == pytest.approx(0.5, abs=0.03)
+    features[0]["properties"]["depth_map"] = False  # no fused footprint at all
+    (run / "cameras.geojson").write_text(json.dumps({"type": "FeatureCollection", "features": features}))
+    assert main(["evaluate", str(dsm), "--area", "footprints"]) == 2
+    assert "cameras.geojson" in capsys.readouterr().err
+    (run / "cameras.geojson").unlink()
+    assert main(["evaluate", str(dsm), "--area", "footprints"]) == 2
+    assert "no cameras.geojson" in capsys.readouterr().err

@@ -115,6 +115,12 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         result["dsm_quality"] = dsm_quality(est)
         result["dsm_vs_truth"] = compare_dsm(est, ref, align="xyz")
         result["dsm_shape_vs_truth"] = compare_dsm(est, ref, align="similarity")
+        if (run_dir / "cameras.geojson").exists():
+            from .evaluate import FOOTPRINTS_AREA, footprints_area
+
+            fp = compare_dsm(est, ref, align="none", area=footprints_area(run_dir, est.crs))
+            result["dsm_completeness_in_footprints"] = {"area": FOOTPRINTS_AREA, "completeness": fp["completeness"],
+                                                        "n_reference_in_area": fp["n_reference_in_area"]}
         result["gsd_m"] = sim.gsd
     poses_path = run_dir / "poses.json"
     if poses_path.exists():
@@ -136,6 +142,10 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         print(f"  DSM vs truth     RMSE {a['rmse']:.3f} m, NMAD {a['nmad']:.3f} m, completeness "
               f"{c['completeness'] * 100:.1f} % (after a shift of {off['dx']:+.2f}, {off['dy']:+.2f}, "
               f"{off['dz']:+.2f} m)")
+        if "dsm_completeness_in_footprints" in result:
+            fpc = result["dsm_completeness_in_footprints"]["completeness"]
+            print(f"  DSM completeness {c['completeness'] * 100:.1f} % of the convex hull of the valid cells, "
+                  f"{fpc * 100:.1f} % of the fused depth maps' footprints")
         sh = result["dsm_shape_vs_truth"]
         print(f"  DSM shape        RMSE {sh['aligned']['rmse']:.3f} m, NMAD {sh['aligned']['nmad']:.3f} m, "
               f"95 % within {sh['aligned']['abs_p95']:.3f} m (after removing the georeferencing: "

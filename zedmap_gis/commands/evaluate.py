@@ -50,10 +50,11 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("DSM metrics")
     g.add_argument("--window", type=int, default=3, metavar="K",
                    help="local standard deviation window, odd number of cells (default 3)")
-    g.add_argument("--area", default="hull", metavar="hull|extent|FILE",
+    g.add_argument("--area", default="hull", metavar="hull|extent|footprints|FILE",
                    help="surveyed area for coverage and completeness: convex hull of the valid cells "
-                        "(default), the whole raster extent, or a GeoJSON polygon file (WGS84, or "
-                        "with a 'crs' member)")
+                        "(default), the whole raster extent, the union of the fused depth maps' ground "
+                        "footprints (the run's cameras.geojson, from --run or the DSM's folder), or a "
+                        "GeoJSON polygon file (WGS84, or with a 'crs' member)")
     g = p.add_argument_group("reference DSM")
     g.add_argument("--reference", metavar="REF_DSM", help="reference DSM (e.g. the simulator's truth/dsm.tif)")
     g.add_argument("--align", choices=("none", "vertical", "xyz", "rigid", "similarity"), default="vertical",
@@ -111,11 +112,12 @@ def _read_cloud(path: str, what: str) -> tuple[Any, str | None]:
     return pts, crs
 
 
-def read_area(path: str, target_crs: str | None) -> Any:
+def read_area(path: str | Path, target_crs: str | None, where: Any = None) -> Any:
     """A GeoJSON polygon (Feature, FeatureCollection or geometry) in ``target_crs``.
 
     Coordinates are WGS84 longitude/latitude (RFC 7946) unless the file has a
-    legacy ``crs`` member (``{"properties": {"name": ...}}``).
+    legacy ``crs`` member (``{"properties": {"name": ...}}``). ``where``, if
+    given, keeps only the features whose ``properties`` it accepts.
     """
     import numpy as np
     import shapely
@@ -128,7 +130,8 @@ def read_area(path: str, target_crs: str | None) -> Any:
     try:
         data = json.loads(p.read_text(encoding="utf-8"))
         if data.get("type") == "FeatureCollection":
-            geoms = [shape(f["geometry"]) for f in data["features"] if f.get("geometry")]
+            geoms = [shape(f["geometry"]) for f in data["features"]
+                     if f.get("geometry") and (where is None or where(f.get("properties") or {}))]
         elif data.get("type") == "Feature":
             geoms = [shape(data["geometry"])]
         else:
@@ -153,6 +156,19 @@ def read_area(path: str, target_crs: str | None) -> Any:
     return geom
 
 
+FOOTPRINTS_AREA = "union of the fused depth maps' ground footprints"
+
+
+def footprints_area(run_dir: Path, target_crs: str | None) -> Any:
+    """The surveyed area of a run: the union of the ground footprints of the frames whose
+    depth maps were fused (``cameras.geojson`` of ``run_dir``), in ``target_crs``."""
+    path = run_dir / "cameras.geojson"
+    if not path.is_file():
+        raise ZedmapError("no cameras.geojson for --area footprints (give the run folder with --run)", path)
+    return read_area(path, target_crs,
+                     where=lambda props: props.get("kind") == "footprint" and bool(props.get("depth_map")))
+
+
 def evaluate(args: argparse.Namespace, progress: Progress | None = None) -> dict[str, Any]:
     """Every metric the arguments ask for, as one JSON-ready dict."""
     from ..metrics import cloud_to_cloud, compare_dsm, dsm_quality, evaluate_markers, parse_gcp_list, read_poses
@@ -165,13 +181,18 @@ def evaluate(args: argparse.Namespace, progress: Progress | None = None) -> dict
         raise ZedmapError(f"--window must be an odd number of at least 3 (got {args.window})")
     dsm = _read_dsm(args.dsm, "DSM")
     area: Any = args.area
-    if area not in ("hull", "extent"):
+    if area == "footprints":
+        area = footprints_area(Path(args.run) if args.run else Path(args.dsm).parent, dsm.crs)
+    elif area not in ("hull", "extent"):
         area = read_area(area, dsm.crs)
+    quality = dsm_quality(dsm, window=args.window, area=area)
+    if args.area == "footprints":
+        quality["area"] = FOOTPRINTS_AREA
     out: dict[str, Any] = {
         "zedmap_evaluate": 1,
         "dsm": str(Path(args.dsm)),
         "crs": dsm.crs,
-        "quality": dsm_quality(dsm, window=args.window, area=area),
+        "quality": quality,
         "reference": None,
         "markers": None,
         "cloud": None,
@@ -190,6 +211,8 @@ def evaluate(args: argparse.Namespace, progress: Progress | None = None) -> dict
             write_cog(args.difference, diff[0])
             res["difference"] = str(Path(args.difference))
         out["reference"] = {"path": str(Path(args.reference)), **res}
+        if args.area == "footprints":
+            out["reference"]["area"] = FOOTPRINTS_AREA
     if args.markers:
         gcp = parse_gcp_list(args.markers)
         poses = read_poses(args.run)
