@@ -701,8 +701,11 @@ def test_stale_blocks_released_on_a_two_strip_flight() -> None:
         return fuser.finalize(), sizes
 
     cloud_free, sizes_free = fuse(release_after=0)
-    cloud_bound, sizes_bound = fuse(release_after=3, release_batch=16)
+    cloud_bound, sizes_bound = fuse(release_after=3, release_batch=16, block_count=1)
     assert cloud_bound.info["releases"] > 0 and cloud_free.info["releases"] == 0
+    # Allocated once from the first map (capacity_maps of them): the bounded grid never grows.
+    assert cloud_bound.info["capacity_blocks"] >= max(sizes_bound) >= sizes_bound[0]
+    assert cloud_bound.info["capacity_blocks"] <= 6 * sizes_bound[0] + 64
     assert max(sizes_bound) < 0.5 * max(sizes_free)
     # Flat: the second strip's live grid is no larger than the first strip's.
     assert max(sizes_bound[16:]) <= 1.25 * max(sizes_bound[:16])

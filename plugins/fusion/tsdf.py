@@ -57,8 +57,10 @@ class TSDFParams(FuserParams):
     ``min_confidence`` pixels below this confidence are ignored;
     ``depth_min`` / ``depth_max`` the depth range used (metres; ``depth_max``
     0 = 4 x the median depth of each map); ``block_resolution`` voxels per
-    block side; ``block_count`` the initial hash-map capacity in blocks (it
-    grows when needed); ``release_distance`` metres: blocks farther than this
+    block side; ``block_count`` the least hash-map capacity in blocks, and
+    ``capacity_maps`` the capacity in first-depth-map's worth of blocks (the
+    grid is allocated once, when the first map's blocks are known; it still
+    grows when needed, but growing rehashes the whole map); ``release_distance`` metres: blocks farther than this
     horizontally from the newest camera are extracted and freed (0 = auto:
     ``release_depths`` x the first map's median depth, about five footprint
     widths; negative = never); ``release_after`` maps: blocks untouched by the
@@ -85,7 +87,8 @@ class TSDFParams(FuserParams):
     depth_min: float = 0.0
     depth_max: float = 0.0
     block_resolution: int = 8
-    block_count: int = 20000
+    block_count: int = 8000
+    capacity_maps: float = 6.0
     release_distance: float = 0.0
     release_depths: float = 8.0
     release_after: int = 4
@@ -104,8 +107,8 @@ class TSDFParams(FuserParams):
             raise ValueError("sdf_trunc must be >= 0 and trunc_voxels > 0")
         if not 0.0 <= self.min_confidence <= 1.0:
             raise ValueError("min_confidence must be between 0 and 1")
-        if self.block_resolution < 2 or self.block_count < 1:
-            raise ValueError("block_resolution must be >= 2 and block_count >= 1")
+        if self.block_resolution < 2 or self.block_count < 1 or self.capacity_maps <= 0:
+            raise ValueError("block_resolution must be >= 2, block_count >= 1 and capacity_maps > 0")
         if not 0.0 <= self.release_share < 1.0:
             raise ValueError("release_share must be in [0, 1)")
         if self.release_depths <= 0 or self.release_batch < 1 or self.release_after < 0:
@@ -191,6 +194,7 @@ class TSDFFuser:
         self._log = getattr(context, "log", None) or (lambda event, **fields: None)
         self._lock = threading.RLock()
         self._vbg: Any = None
+        self._sized = False
         self.voxel_size: float | None = None
         self.gsd_first: float | None = None
         self.release_distance: float | None = None  # metres; None = never
@@ -236,19 +240,32 @@ class TSDFFuser:
             if not np.isfinite(gsd) or gsd <= 0:
                 raise ValueError("cannot derive the voxel size: the first depth map has no valid depth")
             self.voxel_size = float(self.params.voxel_gsd_factor * gsd)
+        self._vbg = self._new_grid(1024)  # a probe: sized once the first map's blocks are known
+        self._sized = False
+        self._log("fusion_grid", voxel_size=self.voxel_size, gsd=gsd,
+                  sdf_trunc=self.voxel_size * self.trunc_multiplier,
+                  block_resolution=self.params.block_resolution)
+
+    def _new_grid(self, capacity: int) -> Any:
         o3c = self._o3c
-        self._vbg = self._o3d.t.geometry.VoxelBlockGrid(
+        return self._o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
             attr_channels=((1), (1), (3)),
             voxel_size=self.voxel_size,
             block_resolution=int(self.params.block_resolution),
-            block_count=int(self.params.block_count),
+            block_count=int(capacity),
             device=self._device,
         )
-        self._log("fusion_grid", voxel_size=self.voxel_size, gsd=gsd,
-                  sdf_trunc=self.voxel_size * self.trunc_multiplier,
-                  block_resolution=self.params.block_resolution)
+
+    def _size_grid(self, first_blocks: int) -> None:
+        """Allocate the grid once, for ``capacity_maps`` maps' worth of blocks (at least
+        ``block_count``): Open3D's hash map grows by rehashing, which costs seconds, and with
+        releases the live grid stays within a few maps."""
+        capacity = max(int(self.params.block_count), int(np.ceil(self.params.capacity_maps * first_blocks)))
+        self._vbg = self._new_grid(capacity)
+        self._sized = True
+        self._log("fusion_capacity", blocks=capacity, first_map_blocks=first_blocks)
 
     def _grid_for(self, camera: CameraModel) -> _PinholeGrid:
         key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, *camera.dist.tolist())
@@ -317,6 +334,8 @@ class TSDFFuser:
             c_img = self._o3d.t.geometry.Image(o3c.Tensor(c)).to(self._device)
             mult = float(self.trunc_multiplier)
             blocks = self._vbg.compute_unique_block_coordinates(d_img, intr, extr, 1.0, dmax, mult)
+            if not self._sized:
+                self._size_grid(int(blocks.shape[0]))
             if self._releases:
                 self._clear_new_blocks(blocks)
             self._vbg.integrate(blocks, d_img, c_img, intr, intr, extr, 1.0, dmax, mult)
@@ -440,6 +459,7 @@ class TSDFFuser:
             "gsd_first_map": self.gsd_first,
             "sdf_trunc": vs * self.trunc_multiplier if vs else None,
             "block_resolution": self.params.block_resolution,
+            "capacity_blocks": None if self._vbg is None else int(self._vbg.hashmap().capacity()),
             "weight_threshold": self.params.weight_threshold,
             "min_confidence": self.params.min_confidence,
             "maps_integrated": self._maps,
