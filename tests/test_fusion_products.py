@@ -721,6 +721,22 @@ def test_stale_blocks_released_on_a_two_strip_flight() -> None:
     # (The side overlap is fused again beside the released points: more points, same surfaces.)
 
 
+@pytest.mark.parametrize("block_resolution", [2, 8])
+def test_bounded_extraction_keeps_every_surface_point(block_resolution: int) -> None:
+    """The fuser extracts with a point estimate (bounded buffers) and doubles it while Open3D's
+    output comes back full (Open3D truncates silently at the estimate): nothing is lost."""
+    registry = load_registry()
+    impl = registry.get("fuser", "tsdf").impl
+    fuser = registry.create("fuser", "tsdf", impl.params_type(block_resolution=block_resolution), None)
+    for dm in box_views(3, 15.0, 160, Similarity()):
+        fuser.integrate(dm)
+    full = fuser._vbg.extract_point_cloud(float(fuser.params.weight_threshold))
+    n = full.point.positions.shape[0]
+    assert n > 10_000
+    assert len(fuser._extract()[0]) == n
+    assert len(fuser._extract(per_block=1)[0]) == n  # a first guess far too low: doubled until it fits
+
+
 @pytest.mark.parametrize("refine", ["samples", "sample", "none"])
 def test_visibility_filter_in_tiles_equals_one_pass(refine: str) -> None:
     """Cut into tiles (bounded memory), the visibility filter keeps exactly the points one pass keeps."""

@@ -336,13 +336,18 @@ class TSDFFuser:
             blocks = self._vbg.compute_unique_block_coordinates(d_img, intr, extr, 1.0, dmax, mult)
             if not self._sized:
                 self._size_grid(int(blocks.shape[0]))
+            if self.params.release_after > 0:
+                touched = self._pack(blocks.cpu().numpy().astype(np.int64).reshape(-1, 3))
+                self._touched.update(dict.fromkeys(touched.tolist(), self._maps + 1))
+            # Release before the hash map would have to grow (a rehash doubles it). Open3D
+            # grows when size + keys asked for exceeds the capacity, counting keys already
+            # present, and the keys are asked for twice (clearing new blocks, integrating).
+            if self.active_blocks + 2 * int(blocks.shape[0]) > int(self._vbg.hashmap().capacity()):
+                self._release(C, force=True)
             if self._releases:
                 self._clear_new_blocks(blocks)
             self._vbg.integrate(blocks, d_img, c_img, intr, intr, extr, 1.0, dmax, mult)
             self._maps += 1
-            if self.params.release_after > 0:
-                touched = self._pack(blocks.cpu().numpy().astype(np.int64).reshape(-1, 3))
-                self._touched.update(dict.fromkeys(touched.tolist(), self._maps))
             active = int(self._vbg.hashmap().size())
             self._peak_blocks = max(self._peak_blocks, active)
             self._release(C)
@@ -381,9 +386,10 @@ class TSDFFuser:
         k = keys.astype(np.int64) + (1 << 20)
         return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
-    def _release(self, centre: np.ndarray) -> int:
+    def _release(self, centre: np.ndarray, force: bool = False) -> int:
         """Extract and erase the blocks that are stale (untouched by the last ``release_after``
-        maps) or farther than ``release_distance`` (xy, model metres) from ``centre``."""
+        maps) or farther than ``release_distance`` (xy, model metres) from ``centre``; unless
+        ``force``, only once they are ``release_batch`` blocks and ``release_share`` of the grid."""
         if self.release_distance is None and self.params.release_after <= 0:
             return 0
         keys = self._active_keys()
@@ -401,7 +407,8 @@ class TSDFFuser:
         n_far = int(far.sum())
         # An extraction scans the whole live grid: release only once the far blocks are a
         # good share of it, so the scans cost about as much as the final extraction.
-        if n_far < max(1, self.params.release_batch, int(self.params.release_share * len(keys))):
+        if n_far == 0 or (not force and n_far < max(self.params.release_batch,
+                                                    int(self.params.release_share * len(keys)))):
             return 0
         pts, cols, nrm = self._extract()
         if len(pts):
@@ -420,11 +427,26 @@ class TSDFFuser:
                   released_points=self._released_points)
         return n_far
 
-    def _extract(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Surface points of the live grid: (N, 3) float64, (N, 3) uint8, (N, 3) float32."""
+    def _extract(self, per_block: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Surface points of the live grid: (N, 3) float64, (N, 3) uint8, (N, 3) float32.
+
+        ``per_block`` the first guess of points per live block (default: one surface
+        layer, ``block_resolution`` squared)."""
         if self._vbg is None or self.active_blocks == 0:
             return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32)
-        pcd = self._vbg.extract_point_cloud(float(self.params.weight_threshold))
+        # Open3D sizes its output buffers for every voxel of the live blocks unless given an
+        # estimate (a GB for 60 000 blocks), and silently truncates at the estimate: start at
+        # one surface layer per block and double while the output comes back full.
+        if per_block is None:
+            per_block = int(self.params.block_resolution) ** 2
+        estimate = max(1024, self.active_blocks * per_block)
+        cap = self.active_blocks * int(self.params.block_resolution) ** 3
+        while True:
+            pcd = self._vbg.extract_point_cloud(float(self.params.weight_threshold), int(estimate))
+            n = 0 if pcd.is_empty() else int(pcd.point.positions.shape[0])
+            if n < estimate or estimate >= cap:
+                break
+            estimate = min(cap, estimate * 2)
         if pcd.is_empty():
             return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32)
         pts = pcd.point.positions.cpu().numpy().astype(np.float64)
