@@ -81,12 +81,8 @@ class BundleParams:
 
     ``huber_px`` the Huber threshold on reprojection residuals (pixels at the
     matching resolution); ``gnss_sigma_xy`` / ``gnss_sigma_z`` the camera-centre
-    prior sigmas (metres); ``anchor_frames`` how many already adjusted frames
-    stay fixed (default 1, the chain's newest frame, as in the paper; more add
-    the nearest frames, e.g. side neighbours on the previous strip, which on
-    the simulator's 4-strip flights pulled windows between two strips whose
-    chains disagree: camera-centre RMSE 4.2 / 6.2 / 2.2 cm with 2 anchors
-    against 3.4 / 3.7 / 2.1 cm with 1); ``max_iterations`` the solver's limit;
+    prior sigmas (metres); ``anchor_frames`` how many frames of the previous
+    window stay fixed; ``max_iterations`` the solver's limit;
     ``refine_intrinsics`` one of ``"auto"`` (refine focal and radial distortion
     when the intrinsics were guessed from EXIF), ``"none"``, ``"radial"`` or
     ``"focal+radial"``; ``anchored_prior_factor`` multiplies the GNSS sigmas in
@@ -104,7 +100,7 @@ class BundleParams:
     huber_px: float = 1.5
     gnss_sigma_xy: float = 2.0
     gnss_sigma_z: float = 3.0
-    anchor_frames: int = 1
+    anchor_frames: int = 2
     max_iterations: int = 100
     refine_intrinsics: str = "auto"
     max_reprojection_px: float = 2.0

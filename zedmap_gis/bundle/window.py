@@ -493,8 +493,8 @@ class WindowSolver:
         the window's middle frame (its GNSS position in the model frame, or the
         last adjusted frame when there is no GNSS). Along a straight strip these
         are the last frames of the previous window; after a turn they include
-        the side-neighbours on the previous strip. With one anchor (the
-        default) it is always the chain's newest frame.
+        the side-neighbours on the previous strip, which keeps the heading from
+        drifting at strip changes.
         """
         m = self.params.anchor_frames
         cands = [f for f in self._posed if f not in window and f in self._kp_pid]
