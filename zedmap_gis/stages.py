@@ -81,8 +81,11 @@ class BundleParams:
 
     ``huber_px`` the Huber threshold on reprojection residuals (pixels at the
     matching resolution); ``gnss_sigma_xy`` / ``gnss_sigma_z`` the camera-centre
-    prior sigmas (metres); ``anchor_frames`` how many frames of the previous
-    window stay fixed; ``max_iterations`` the solver's limit;
+    prior sigmas (metres); ``anchor_frames`` how many already adjusted frames
+    stay fixed (the newest, then the nearest: after a turn, side neighbours
+    on the previous strip; 1, the paper's, lowered camera-centre errors on
+    simulated 4-strip flights but lost two windows over Brighton's canopy
+    when matching at 600 px, so the default is 2); ``max_iterations`` the solver's limit;
     ``refine_intrinsics`` one of ``"auto"`` (refine focal and radial distortion
     when the intrinsics were guessed from EXIF), ``"none"``, ``"radial"`` or
     ``"focal+radial"``; ``anchored_prior_factor`` multiplies the GNSS sigmas in
