@@ -644,6 +644,19 @@ def test_local_frame_products_say_so(tmp_path: Path) -> None:
     assert abs(z_dsm[z_dsm != DSM_NODATA].max() - 20.0) < 0.1
 
 
+def assert_same_surfaces(cloud_free: PointCloud, cloud_bound: PointCloud) -> None:
+    """The DSMs of both clouds cover the same cells at the same heights. Blocks created after a
+    release start empty (Open3D reuses erased slots uncleared): no stale surfaces from elsewhere,
+    so no raised cells."""
+    grid = Grid.around(cloud_free.points, 0.5)
+    Hf, _ = rasterize_max(cloud_free.points, grid)
+    Hb, _ = rasterize_max(cloud_bound.points, grid)
+    assert np.isfinite(Hb).sum() >= 0.98 * np.isfinite(Hf).sum()
+    both = np.isfinite(Hf) & np.isfinite(Hb)
+    assert np.median(np.abs(Hf[both] - Hb[both])) < 0.01
+    assert np.percentile(np.abs(Hf[both] - Hb[both]), 99) < 0.05
+
+
 def test_memory_bounded_fusion() -> None:
     """Released blocks keep the live hash map bounded while the cloud keeps every surface."""
     views = box_views(24, 12.0, 192, Similarity(), y0=-140.0)
@@ -665,16 +678,7 @@ def test_memory_bounded_fusion() -> None:
     assert max(sizes_bound) < 0.45 * max(sizes_free)  # bounded: the unbounded grid keeps growing
     assert max(sizes_bound[len(views) // 2:]) <= 1.3 * max(sizes_bound[: len(views) // 2])
     assert len(cloud_bound) >= 0.97 * len(cloud_free)
-    # Same surfaces: the DSMs of both clouds cover the same cells at the same heights.
-    grid = Grid.around(cloud_free.points, 0.5)
-    Hf, _ = rasterize_max(cloud_free.points, grid)
-    Hb, _ = rasterize_max(cloud_bound.points, grid)
-    assert np.isfinite(Hb).sum() >= 0.98 * np.isfinite(Hf).sum()
-    both = np.isfinite(Hf) & np.isfinite(Hb)
-    assert np.median(np.abs(Hf[both] - Hb[both])) < 0.01
-    # Blocks created after a release start empty (Open3D reuses erased slots uncleared): no
-    # stale surfaces from elsewhere, so no extra points and no raised cells.
-    assert np.percentile(np.abs(Hf[both] - Hb[both]), 99) < 0.05
+    assert_same_surfaces(cloud_free, cloud_bound)
     assert len(cloud_bound) <= 1.03 * len(cloud_free)
 
 
@@ -709,15 +713,7 @@ def test_stale_blocks_released_on_a_two_strip_flight() -> None:
     assert max(sizes_bound) < 0.5 * max(sizes_free)
     # Flat: the second strip's live grid is no larger than the first strip's.
     assert max(sizes_bound[16:]) <= 1.25 * max(sizes_bound[:16])
-    grid = Grid.around(cloud_free.points, 0.5)
-    Hf, _ = rasterize_max(cloud_free.points, grid)
-    Hb, _ = rasterize_max(cloud_bound.points, grid)
-    assert np.isfinite(Hb).sum() >= 0.98 * np.isfinite(Hf).sum()
-    both = np.isfinite(Hf) & np.isfinite(Hb)
-    assert np.median(np.abs(Hf[both] - Hb[both])) < 0.01
-    # Blocks created after a release start empty (Open3D reuses erased slots uncleared): no
-    # stale surfaces from elsewhere, so no extra points and no raised cells.
-    assert np.percentile(np.abs(Hf[both] - Hb[both]), 99) < 0.05
+    assert_same_surfaces(cloud_free, cloud_bound)
     # (The side overlap is fused again beside the released points: more points, same surfaces.)
 
 

@@ -241,7 +241,6 @@ class TSDFFuser:
                 raise ValueError("cannot derive the voxel size: the first depth map has no valid depth")
             self.voxel_size = float(self.params.voxel_gsd_factor * gsd)
         self._vbg = self._new_grid(1024)  # a probe: sized once the first map's blocks are known
-        self._sized = False
         self._log("fusion_grid", voxel_size=self.voxel_size, gsd=gsd,
                   sdf_trunc=self.voxel_size * self.trunc_multiplier,
                   block_resolution=self.params.block_resolution)

@@ -103,6 +103,21 @@ class MergeResult:
     stats: dict[str, float] = field(default_factory=dict)
 
 
+def _result(z: np.ndarray, n_agree: np.ndarray, rel_sigma: np.ndarray, conflict: np.ndarray) -> MergeResult:
+    """Conflicting pixels dropped (NaN, ``n_agree`` 0) and the merge's pixel shares."""
+    n_agree[conflict] = 0
+    bad = n_agree == 0
+    z[bad] = np.nan
+    rel_sigma[bad] = np.nan
+    total = z.size
+    stats = {
+        "multi_pair": float((n_agree >= 2).sum() / total),
+        "single_pair": float((n_agree == 1).sum() / total),
+        "conflict": float(conflict.sum() / total),
+    }
+    return MergeResult(z.astype(np.float32), n_agree, rel_sigma.astype(np.float32), stats)
+
+
 def merge_pairs(
     depths: list[np.ndarray],
     disps: list[np.ndarray],
@@ -140,16 +155,7 @@ def merge_pairs(
         rel_sigma = 1.0 / np.sqrt(wsum)
     n_agree = agree.sum(axis=0).astype(np.int8)
     conflict = (n_valid >= 2) & (n_agree < 2)
-    n_agree[conflict] = 0
-    z[(n_agree == 0)] = np.nan
-    rel_sigma[n_agree == 0] = np.nan
-    total = z.size
-    stats = {
-        "multi_pair": float((n_agree >= 2).sum() / total),
-        "single_pair": float((n_agree == 1).sum() / total),
-        "conflict": float(conflict.sum() / total),
-    }
-    return MergeResult(z.astype(np.float32), n_agree, rel_sigma.astype(np.float32), stats)
+    return _result(z, n_agree, rel_sigma, conflict)
 
 
 def _merge_two(
@@ -173,17 +179,7 @@ def _merge_two(
         z = (np.where(f0, z0, 0.0) * w0 + np.where(f1, z1, 0.0) * w1) / wsum
         rel_sigma = s / np.sqrt(wsum)
     n_agree = (f0.astype(np.int8) + f1.astype(np.int8))
-    n_agree[conflict] = 0
-    bad = n_agree == 0
-    z[bad] = np.nan
-    rel_sigma[bad] = np.nan
-    total = z.size
-    stats = {
-        "multi_pair": float((n_agree >= 2).sum() / total),
-        "single_pair": float((n_agree == 1).sum() / total),
-        "conflict": float(conflict.sum() / total),
-    }
-    return MergeResult(z.astype(np.float32), n_agree, rel_sigma.astype(np.float32), stats)
+    return _result(z, n_agree, rel_sigma, conflict)
 
 
 @dataclass
