@@ -72,9 +72,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-real", action="store_true", help="skip the pycolmap comparison")
     p.add_argument("--datasets", nargs="+", default=["toledo", "brighton_beach"],
                    help="folders under ../shared/data with images/")
-    p.add_argument("--width", type=int, default=1200, help="width of the resized copies, pixels")
-    p.add_argument("--downsample", type=float, default=1.0,
-                   help="our matcher's downsample of the copies (1.0: the same pixels as COLMAP)")
+    p.add_argument("--width", type=int, default=1200,
+                   help="width of the resized copies, pixels; 0: the original frames, each tool at its defaults")
+    p.add_argument("--downsample", type=float, default=None,
+                   help="our matcher's downsample (default 1.0 on resized copies: the same pixels as COLMAP; "
+                        "the pipeline's own default on the original frames)")
+    p.add_argument("--ours", choices=["ba", "all"], default="ba",
+                   help="our pipeline up to BA, or end to end (depth, fusion, products)")
     p.add_argument("--backend", default="scipy", help="our BA backend in the real-data part")
     p.add_argument("--colmap-matching", choices=["exhaustive", "sequential"], default="exhaustive")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON results file")
@@ -247,20 +251,23 @@ def run_colmap(images: Path, work: Path, matching: str) -> dict[str, Any]:
     return result
 
 
-def run_ours(images: Path, work: Path, downsample: float, backend: str) -> dict[str, Any]:
-    """Our pipeline up to BA; georeferenced camera centres by image name."""
+def run_ours(images: Path, work: Path, downsample: float | None, backend: str,
+             stop_after: str = "ba") -> dict[str, Any]:
+    """Our pipeline up to BA (or end to end); georeferenced camera centres by image name."""
     from zedmap_gis.config import load_config
     from zedmap_gis.plugins import load_registry
     from zedmap_gis.runner import Runner
 
     reg = load_registry()
-    overrides = {"input": {"images": str(images)}, "matcher": {"name": "sift", "downsample": downsample},
-                 "bundle_adjuster": {"name": backend}}
-    cfg = load_config(reg, None, overrides, stop_after="ba")
+    matcher: dict[str, Any] = {"name": "sift"}
+    if downsample is not None:
+        matcher["downsample"] = downsample
+    overrides = {"input": {"images": str(images)}, "matcher": matcher, "bundle_adjuster": {"name": backend}}
+    cfg = load_config(reg, None, overrides, stop_after=stop_after)
     src = reg.create("frame_source", cfg.frame_source.name, cfg.frame_source.params, None)
     paths = list(src.paths(images))
     t, c0 = time.perf_counter(), time.process_time()
-    runner = Runner(cfg, reg, work / "ours", stop_after="ba")
+    runner = Runner(cfg, reg, work / "ours", stop_after=stop_after)
     summary = runner.run(paths, total=len(paths))
     total, cpu = time.perf_counter() - t, time.process_time() - c0
     georef, gstats = runner._solver.final_georef() if runner._solver is not None else (None, {})
@@ -328,20 +335,28 @@ def bench_real(args: argparse.Namespace) -> list[dict[str, Any]]:
             rows.append({"dataset": name, "status": "missing"})
             continue
         work = Path(tempfile.mkdtemp(prefix=f"bench_ba_{name}_"))
-        copies = resized_copies(src, work / "images", args.width)
-        print(f"\n{name}: {len(copies)} frames resized to {args.width} px in {work / 'images'}", flush=True)
-        row: dict[str, Any] = {"dataset": name, "frames": len(copies), "width_px": args.width,
-                               "our_matcher_downsample": args.downsample, "our_backend": args.backend,
-                               "colmap_matching": args.colmap_matching}
+        if args.width > 0:
+            images = work / "images"
+            copies = resized_copies(src, images, args.width)
+            print(f"\n{name}: {len(copies)} frames resized to {args.width} px in {images}", flush=True)
+            downsample = 1.0 if args.downsample is None else args.downsample
+        else:
+            images = src
+            copies = sorted(p for p in src.iterdir() if p.suffix.lower() in (".jpg", ".jpeg"))
+            print(f"\n{name}: {len(copies)} original frames in {src}", flush=True)
+            downsample = args.downsample
+        row: dict[str, Any] = {"dataset": name, "frames": len(copies), "width_px": args.width or "original",
+                               "our_matcher_downsample": downsample, "our_backend": args.backend,
+                               "ours_stop_after": args.ours, "colmap_matching": args.colmap_matching}
         t = time.perf_counter()
         try:
-            col = run_colmap(work / "images", work, args.colmap_matching)
+            col = run_colmap(images, work, args.colmap_matching)
         except Exception as exc:  # a failed mapping is a result
             col = {"centres": {}, "total_s": time.perf_counter() - t, "message": f"{type(exc).__name__}: {exc}"}
         row["load_average_before"] = os.getloadavg()[0]
         print(f"  pycolmap: {col['total_s']:.1f} s, registered {len(col['centres'])}/{len(copies)} "
               f"({', '.join(f'{k} {v:.1f} s' for k, v in col.get('times_s', {}).items())})", flush=True)
-        ours = run_ours(work / "images", work, args.downsample, args.backend)
+        ours = run_ours(images, work, downsample, args.backend, args.ours)
         print(f"  ours:     {ours['total_s']:.1f} s, adjusted {len(ours['centres'])}/{ours['frames']} frames, "
               f"{ours['fallback_windows']} fallback windows of {ours['windows']}", flush=True)
         cmp_ = compare_centres(ours["centres"], col["centres"], ours["gnss"])
@@ -357,6 +372,8 @@ def bench_real(args: argparse.Namespace) -> list[dict[str, Any]]:
             "colmap_s_per_frame": col["total_s"] / n,
             "ours_s_per_frame": ours["total_s"] / n,
             "time_ratio_colmap_over_ours": col["total_s"] / ours["total_s"],
+            "time_ratio_colmap_mapping_over_ours": col.get("times_s", {}).get("incremental_mapping", float("nan"))
+            / ours["total_s"],
             "colmap_cpu_s_per_frame": col.get("cpu_s", float("nan")) / n,
             "ours_cpu_s_per_frame": ours["cpu_s"] / n,
             "cpu_ratio_colmap_over_ours": col.get("cpu_s", float("nan")) / ours["cpu_s"],
@@ -365,10 +382,12 @@ def bench_real(args: argparse.Namespace) -> list[dict[str, Any]]:
             "centres_incl_localized": cmp_all,
         })
         rows.append(row)
-    print("\nThis BA vs pycolmap incremental mapping (same resized frames)")
+    frames = f"resized to {args.width} px" if args.width > 0 else "original frames, each tool at its defaults"
+    ours_what = "up to BA" if args.ours == "ba" else "end to end"
+    print(f"\nOurs ({ours_what}) vs pycolmap (extraction, matching, incremental mapping; {frames})")
     print(f"{'dataset':15s} {'frames':>6s} {'colmap reg':>10s} {'ours adj':>8s} {'colmap s/fr':>11s} "
-          f"{'ours s/fr':>9s} {'ratio':>6s} {'cpu ratio':>9s} {'C rmse m':>8s} {'C max m':>8s} {'ours-GNSS':>9s} "
-          f"{'colmap-GNSS':>11s}")
+          f"{'ours s/fr':>9s} {'ratio':>6s} {'map ratio':>9s} {'cpu ratio':>9s} {'C rmse m':>8s} {'C max m':>8s} "
+          f"{'ours-GNSS':>9s} {'colmap-GNSS':>11s}")
     for r in rows:
         if r.get("status") == "missing":
             print(f"{r['dataset']:15s} missing")
@@ -376,7 +395,7 @@ def bench_real(args: argparse.Namespace) -> list[dict[str, Any]]:
         c = r["centres"]
         print(f"{r['dataset']:15s} {r['frames']:6d} {r['colmap_registered']:10d} {r['ours_adjusted']:8d} "
               f"{r['colmap_s_per_frame']:11.2f} {r['ours_s_per_frame']:9.2f} {r['time_ratio_colmap_over_ours']:6.2f} "
-              f"{r['cpu_ratio_colmap_over_ours']:9.2f} "
+              f"{r['time_ratio_colmap_mapping_over_ours']:9.2f} {r['cpu_ratio_colmap_over_ours']:9.2f} "
               f"{c.get('rmse_m', float('nan')):8.3f} {c.get('max_m', float('nan')):8.3f} "
               f"{c.get('ours_vs_gnss_rmse_m', float('nan')):9.3f} {c.get('colmap_vs_gnss_rmse_m', float('nan')):11.3f}")
         a = r["centres_incl_localized"]

@@ -19,8 +19,10 @@ Experiments (``--only`` picks some):
   cluster (median and 95th percentile).
 * ``scaling``: 10, 20, 40, 80 simulated frames (time per frame and peak
   memory should stay flat) and processing widths 512, 1024, 2048.
-* ``peers``: pycolmap's incremental mapping on the same frames (delegates to
-  ``bench_ba.py``'s comparison, whose JSON it summarises).
+* ``peers``: pycolmap's extraction, matching and incremental mapping on the
+  same frames (delegates to ``bench_ba.py``, twice: on copies resized to
+  1200 px against ours up to BA, and on the original frames, each tool at its
+  defaults, against ours end to end; it summarises both JSON files).
 
 Usage::
 
@@ -347,12 +349,38 @@ def exp_scaling(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def exp_peers(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """pycolmap against ours on the real frames, in ``bench_ba.py``'s two modes.
+
+    ``resized``: copies 1200 px wide, our matcher at full scale of the copies,
+    ours up to BA (the same pixels for both). ``original``: the data sets'
+    own frames, each tool at its defaults (COLMAP's SIFT caps images at
+    3200 px), ours end to end at the processing width.
+    """
     script = ROOT / "benchmarks" / "bench_ba.py"
-    r = subprocess.run([sys.executable, str(script), "--no-solvers"] if "--no-solvers" in script.read_text()
-                       else [sys.executable, str(script)], capture_output=True, text=True, timeout=7200)
-    data = json.loads((RESULTS / "ba.json").read_text()) if (RESULTS / "ba.json").exists() else {}
-    return [{"experiment": "peers", "returncode": r.returncode, "bench_ba": data.get("real", data),
-             "stderr_tail": r.stderr[-1500:]}]
+    datasets = [d for d in args.datasets if d != "sim"]
+    modes = {"resized": ["--width", "1200", "--ours", "ba"],
+             "original": ["--width", "0", "--ours", "all"]}
+    rows = []
+    for mode, extra in modes.items():
+        out = RESULTS / ("ba.json" if mode == "resized" else "ba_original.json")
+        cmd = [sys.executable, str(script), "--no-synthetic", "--datasets", *datasets, *extra, "--out", str(out)]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=7200)
+        data = json.loads(out.read_text()) if r.returncode == 0 and out.exists() else {}
+        for v in data.get("vs_colmap", []):
+            if v.get("status") == "missing":
+                continue
+            rows.append({"experiment": "peers", "mode": mode, "dataset": v["dataset"], "frames": v["frames"],
+                         "ours_stop_after": v.get("ours_stop_after", "ba"),
+                         "colmap_registered": v["colmap_registered"], "ours_adjusted": v["ours_adjusted"],
+                         "colmap_s_per_frame": v["colmap_s_per_frame"], "ours_s_per_frame": v["ours_s_per_frame"],
+                         "colmap_times_s": v["colmap"].get("times_s", {}),
+                         "ratio": v["time_ratio_colmap_over_ours"],
+                         "mapping_ratio": v.get("time_ratio_colmap_mapping_over_ours", float("nan")),
+                         "centre_rmse_m": v["centres"].get("rmse_m", float("nan"))})
+        if r.returncode != 0 or not data:
+            rows.append({"experiment": "peers", "mode": mode, "returncode": r.returncode,
+                         "stderr_tail": r.stderr[-1500:]})
+    return rows
 
 
 EXPERIMENTS = {
@@ -413,6 +441,20 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         for r in sc:
             what = f"{r['frames']} frames" if r["experiment"] == "scaling_frames" else f"width {r['width']}"
             lines.append(f"| {what} | {r['per_frame']['end_to_end']:.2f} | {r['peak_rss_mib']:.0f} |")
+        lines.append("")
+    pe = [r for r in rows if r["experiment"] == "peers" and "ratio" in r]
+    if pe:
+        lines += ["| peers: pycolmap vs ours | frames | pycolmap s/frame (extract / match / map) | ours s/frame "
+                  "| ratio | mapping alone / ours | centres RMSE m |", "|---|---|---|---|---|---|---|"]
+        for r in pe:
+            n = r["frames"]
+            ts = r["colmap_times_s"]
+            parts = " / ".join(f"{ts[k] / n:.2f}" for k in ts)
+            what = ("resized 1200 px, ours to BA" if r["mode"] == "resized"
+                    else "original frames, ours end to end")
+            lines.append(f"| {r['dataset']} ({what}) | {n} | {r['colmap_s_per_frame']:.2f} ({parts}) | "
+                         f"{r['ours_s_per_frame']:.2f} | {r['ratio']:.1f} x | {r['mapping_ratio']:.1f} x | "
+                         f"{r['centre_rmse_m']:.2f} |")
         lines.append("")
     q = [r for r in rows if r["experiment"] == "datasets" and "quality" in r]
     if q:
