@@ -289,17 +289,19 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
             elif e["event"] == "cluster_closed" and last_frame is not None and "end" not in e["reason"]:
                 # (a cluster closed by the end of the stream waits for the idle timeout: left out)
                 closed_by[e["cluster"]] = last_frame
-        lat, lag = [], []
+        # A cluster is fused when its last depth map is (one per cluster by default).
+        fused_at: dict[int, float] = {}
         for e in events:
-            if e["event"] != "depth_done":
-                continue
-            done = wall0 + e["t"]
-            for i in cluster_frames.get(e["cluster"], []):
+            if e["event"] == "depth_done":
+                fused_at[e["cluster"]] = max(fused_at.get(e["cluster"], 0.0), wall0 + e["t"])
+        lat, lag = [], []
+        for cluster, done in fused_at.items():
+            for i in cluster_frames.get(cluster, []):
                 frame_name = index_name.get(i)
                 if frame_name in arrivals:
                     lat.append(done - arrivals[frame_name])
-            if closed_by.get(e["cluster"]) in arrivals:
-                lag.append(done - arrivals[closed_by[e["cluster"]]])
+            if closed_by.get(cluster) in arrivals:
+                lag.append(done - arrivals[closed_by[cluster]])
         row = {"experiment": "streaming", "dataset": name, "interval_s": args.interval, "frames": len(frames),
                "frames_fused": len(lat), "clusters_fused": len(lag), "peak_rss_mib": peak / 2**20,
                "returncode": proc.returncode, "stderr_tail": err[-1500:]}

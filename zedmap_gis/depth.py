@@ -1,7 +1,8 @@
 """Depth requests for the depth-model stage, and depth maps on disk.
 
-The middle frame of a cluster and its BA neighbours are loaded at the
-processing width with the refined camera scaled to match; the middle frame's
+The middle frame of a cluster (or, with ``depth_model.frames``, each of the
+window's or the cluster's frames) and its stereo neighbours are loaded at the
+processing width with the refined camera scaled to match; the frame's
 anchors are scaled to the same pixel grid.
 """
 
@@ -54,6 +55,37 @@ def make_view(frame: Frame, camera: CameraModel, pose: Pose, width: int) -> View
     return View(frame=frame.index, image=image, camera=cam, pose=pose)
 
 
+def depth_frames(cluster: Cluster, result: WindowResult, mode: str = "middle") -> list[int]:
+    """The frames of ``cluster`` that get a depth map, the middle first.
+
+    ``mode`` (:attr:`zedmap_gis.stages.DepthParams.frames`): ``"middle"``;
+    ``"window"`` adds the middle's bundle-adjusted neighbours; ``"all"`` every
+    other member with a pose (PnP-localized). Frames without a pose are left out.
+    """
+    out = [cluster.middle]
+    if mode in ("window", "all"):
+        out += [f for f in cluster.window if f != cluster.middle and f in result.poses]
+    if mode == "all":
+        out += [f for f in cluster.frames if f not in out and (f in result.poses or f in result.localized)]
+    return out
+
+
+def _partners(ref: int, cluster: Cluster, result: WindowResult) -> list[int]:
+    """Stereo partners of a non-middle reference: the nearest posed frames in the stream,
+    one before and one after it where there are (bundle-adjusted frames preferred)."""
+    adjusted = [f for f in result.poses if f != ref]
+    placed = [f for f in result.localized if f != ref and f not in result.poses]
+    out: list[int] = []
+    for side in (lambda f: f < ref, lambda f: f > ref):
+        for pool in (adjusted, placed):
+            cands = sorted((f for f in pool if side(f)), key=lambda f: abs(f - ref))
+            if cands:
+                out.append(cands[0])
+                break
+    rest = sorted((f for f in adjusted + placed if f not in out), key=lambda f: (f not in result.poses, abs(f - ref)))
+    return out + rest[: max(0, 2 - len(out))]
+
+
 def build_request(
     cluster: Cluster,
     result: WindowResult,
@@ -61,23 +93,40 @@ def build_request(
     width: int,
     device: str = "cpu",
     seed: int = 0,
+    reference: int | None = None,
 ) -> DepthRequest:
-    """The depth request of a cluster: middle frame, neighbours, anchors at ``width`` px."""
-    camera = result.camera or frames[cluster.middle].camera
+    """The depth request of one frame of a cluster at ``width`` px: the frame (the middle by
+    default), its stereo neighbours and its anchors.
+
+    The middle frame's neighbours are its BA neighbours (the pose anchors when
+    the window has fewer than two); another frame's are given by :func:`_partners`.
+    """
+    ref_id = cluster.middle if reference is None else reference
+    camera = result.camera or frames[ref_id].camera
     if camera is None:
-        raise ZedmapError(f"cluster {cluster.id}: no camera for the middle frame")
-    if cluster.middle not in result.poses:
-        raise ZedmapError(f"cluster {cluster.id}: the middle frame has no pose")
-    ref = make_view(frames[cluster.middle], camera, result.poses[cluster.middle], width)
-    others = [f for f in cluster.window if f != cluster.middle and f in result.poses]
-    if len(others) < 2:
-        others += [f for f in result.fixed if f in result.poses and f not in others]
-    neighbours = [make_view(frames[f], camera, result.poses[f], width) for f in others]
-    anchors = result.anchors
+        raise ZedmapError(f"cluster {cluster.id}: no camera for frame {ref_id}")
+
+    def pose_of(f: int) -> Pose | None:
+        return result.poses.get(f, result.localized.get(f))
+
+    if pose_of(ref_id) is None:
+        what = "the middle frame" if ref_id == cluster.middle else f"frame {ref_id}"
+        raise ZedmapError(f"cluster {cluster.id}: {what} has no pose")
+    ref = make_view(frames[ref_id], camera, pose_of(ref_id), width)
+    if ref_id == cluster.middle:
+        others = [f for f in cluster.window if f != cluster.middle and f in result.poses]
+        if len(others) < 2:
+            others += [f for f in result.fixed if f in result.poses and f not in others]
+    else:
+        others = _partners(ref_id, cluster, result)
+    neighbours = [make_view(frames[f], camera, pose_of(f), width) for f in others]
+    anchors = result.frame_anchors.get(ref_id)
+    if anchors is None and ref_id == cluster.middle:
+        anchors = result.anchors
     if anchors is None:
         from .model import Anchors
 
-        anchors = Anchors(cluster.middle, np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 3)))
+        anchors = Anchors(ref_id, np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 3)))
     scaled = anchors.scaled(ref.camera.width / camera.width)
     return DepthRequest(
         cluster=cluster.id, reference=ref, neighbours=neighbours, anchors=scaled,

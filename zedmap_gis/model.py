@@ -374,8 +374,9 @@ class WindowResult:
     the window; ``localized`` the poses of the cluster's other frames, found by
     PnP on the window's tie-points (not bundle-adjusted); ``fixed`` lists the pose anchors that were held fixed;
     ``points`` (N, 3) the triangulated tie-points; ``anchors`` the sparse depth
-    of the middle frame; ``fallback`` is true when the window failed and the
-    poses come from GNSS/metadata alone.
+    of the middle frame, ``frame_anchors`` that of every posed frame of the
+    cluster (the middle's included); ``fallback`` is true when the window
+    failed and the poses come from GNSS/metadata alone.
     """
 
     cluster: int
@@ -389,6 +390,7 @@ class WindowResult:
     fallback: bool = False
     camera: CameraModel | None = None
     localized: dict[int, Pose] = field(default_factory=dict)
+    frame_anchors: dict[int, Anchors] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------

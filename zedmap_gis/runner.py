@@ -76,7 +76,11 @@ class StageTimer:
 
 @dataclass
 class RunSummary:
-    """What a run did: frames used and skipped, clusters, windows, timings, products."""
+    """What a run did: frames used and skipped, clusters, windows, depth maps, timings, products.
+
+    ``depth_maps``: one record per depth map made (``cluster``, ``frame`` index,
+    ``path`` of the work file, ``valid`` fraction, ``seconds``).
+    """
 
     out_dir: Path
     frames: list[Frame]
@@ -89,6 +93,7 @@ class RunSummary:
     frame: LocalFrame | None
     metrics: dict[str, Any] = field(default_factory=dict)
     cluster_timings: dict[int, dict[str, float]] = field(default_factory=dict)
+    depth_maps: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -109,6 +114,7 @@ class RunSummary:
                 {"cluster": w.cluster, "fallback": w.fallback, "fixed": w.fixed, **w.stats.to_dict()}
                 for w in self.windows
             ],
+            "depth_maps": self.depth_maps,
             "timings": self.timings,
             "cluster_timings": self.cluster_timings,
             "products": self.products,
@@ -395,7 +401,7 @@ class Runner:
                  **result.stats.to_dict())
         if self.stop_after == "ba":
             return
-        self._futures.append((cluster, self._submit_depth(cluster, result)))
+        self._futures.extend((cluster, fut) for fut in self._submit_depth(cluster, result))
 
     def _update_from_window(self, result: WindowResult) -> None:
         """Ground level and camera heading offset learnt from the newest window."""
@@ -408,7 +414,7 @@ class Runner:
         if offset is not None:
             self.clusterer.heading_offset = offset
 
-    def _request(self, cluster: Cluster, result: WindowResult) -> Any:
+    def _request(self, cluster: Cluster, result: WindowResult, frame: int | None = None) -> Any:
         from .depth import build_request, depth_device
 
         params = self.config.depth_model.params
@@ -418,13 +424,14 @@ class Runner:
             self._depth_device = depth_device(params.device, impl.devices)
         request = build_request(
             cluster, result, self.frames, width=params.width,
-            device=self._depth_device, seed=params.seed,
+            device=self._depth_device, seed=params.seed, reference=frame,
         )
         self.timer.add("depth_load", time.monotonic() - t, cluster.id)
         return request
 
-    def _submit_depth(self, cluster: Cluster, result: WindowResult) -> Any:
-        """Hand the cluster's depth (and, in process, fusion) to the executor.
+    def _submit_depth(self, cluster: Cluster, result: WindowResult) -> list[Any]:
+        """Hand the cluster's depth maps (and, in process, fusion) to the executor: one task
+        per frame of :func:`zedmap_gis.depth.depth_frames` (``depth_model.frames``).
 
         In-process executors (threads, serial) run depth and fusion together in
         the task. An executor whose workers are other processes or machines
@@ -432,18 +439,21 @@ class Runner:
         the depth model's name and parameters; the depth map comes back and is
         fused here.
         """
+        from .depth import depth_frames
+
         executor = self.stages["executor"]
+        sc = self.config.depth_model
+        which = depth_frames(cluster, result, getattr(sc.params, "frames", "middle"))
         if getattr(executor, "in_process", True):
-            return executor.submit(self._depth_task, cluster, result)
+            return [executor.submit(self._depth_task, cluster, result, f) for f in which]
         from .tasks import predict_depth
 
-        request = self._request(cluster, result)
-        sc = self.config.depth_model
-        return executor.submit(predict_depth, sc.name, sc.params, request)
+        return [executor.submit(predict_depth, sc.name, sc.params, self._request(cluster, result, f))
+                for f in which]
 
-    def _depth_task(self, cluster: Cluster, result: WindowResult) -> dict[str, Any]:
-        """Depth of the cluster's middle frame, then fusion (runs on the executor)."""
-        request = self._request(cluster, result)
+    def _depth_task(self, cluster: Cluster, result: WindowResult, frame: int | None = None) -> dict[str, Any]:
+        """Depth of one frame of the cluster (the middle by default), then fusion (runs on the executor)."""
+        request = self._request(cluster, result, frame)
         t = time.monotonic()
         depth = self.stages["depth_model"].predict(request)
         self.timer.add("depth", time.monotonic() - t, cluster.id)
@@ -454,7 +464,8 @@ class Runner:
         from .depth import save_depth
 
         depth.cluster = cluster.id
-        path = self.work_dir / f"depth_{cluster.id:04d}.npz"
+        suffix = "" if depth.frame == cluster.middle else f"_f{depth.frame:05d}"
+        path = self.work_dir / f"depth_{cluster.id:04d}{suffix}.npz"
         save_depth(path, depth)
         record = {"cluster": cluster.id, "frame": depth.frame, "path": str(path),
                   "valid": depth.valid_fraction(), "seconds": t_depth}
@@ -590,6 +601,7 @@ class Runner:
             products=products,
             seconds=time.monotonic() - self.t0,
             frame=self.local_frame,
+            depth_maps=list(self._depth_records),
         )
         write_json_atomic(self.out_dir / "run_summary.json", summary.to_dict())
         return summary

@@ -124,14 +124,30 @@ class BundleParams:
             raise ValueError("huber_px, GNSS/attitude sigmas and max_reprojection_px must be positive")
 
 
+DEPTH_FRAMES = ("middle", "window", "all")
+
+
 @dataclass
 class DepthParams:
     """Dense depth. ``width`` the processing width (pixels); ``device`` one of
-    ``"auto"``, ``"cpu"``, ``"cuda"``; ``seed`` for stochastic backends."""
+    ``"auto"``, ``"cpu"``, ``"cuda"``; ``seed`` for stochastic backends.
+
+    ``frames``: which frames of a cluster get a depth map (each fused on its
+    own): ``"middle"`` (the paper's: the middle frame only), ``"window"``
+    (the middle and its two bundle-adjusted neighbours) or ``"all"`` (also
+    the cluster's other members, posed by PnP on the window's tie-points).
+    More views fill the ground that buildings and trees hide from the middle
+    frame, at one depth map (and fusion) per extra frame.
+    """
 
     width: int = 1024
     device: str = "auto"
     seed: int = 0
+    frames: str = "middle"
+
+    def __post_init__(self) -> None:
+        if self.frames not in DEPTH_FRAMES:
+            raise ValueError(f"frames must be one of {', '.join(DEPTH_FRAMES)}, not {self.frames!r}")
 
 
 @dataclass

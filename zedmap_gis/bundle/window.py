@@ -35,7 +35,7 @@ from ..errors import ZedmapError
 from ..geometry import rotation_from_ypr
 from ..georef import GeorefObservation, Similarity, estimate_similarity
 from ..matching import FeatureStore, match_window
-from ..model import BAStats, CameraModel, Cluster, Frame, Pose, WindowResult
+from ..model import Anchors, BAStats, CameraModel, Cluster, Frame, Pose, WindowResult
 from ..stages import BAProblem, BundleAdjuster, BundleParams, Matcher, MatcherParams
 from .anchors import make_anchors, save_anchors
 from .triangulate import max_ray_angle, triangulate_tracks
@@ -387,13 +387,22 @@ class WindowSolver:
         obs_full[obs_point, [track_frames.index(f) for f in obs_frame]] = True
         ang = max_ray_angle(sol.points, obs_full, cent)
         jm = track_frames.index(cluster.middle) if cluster.middle in track_frames else None
-        sel = (max_e <= self.params.max_reprojection_px) & (ang >= self.params.min_triangulation_deg)
-        if jm is not None:
-            sel &= obs_full[:, jm]
-        anchors_mid = make_anchors(
-            cluster.middle, sol.poses[cluster.middle], full_cam, sol.points[sel], point_rms[sel],
-            n_obs[sel], ang[sel], sol.rmse_final, 1.0 / sx,
-        )
+        reliable = (max_e <= self.params.max_reprojection_px) & (ang >= self.params.min_triangulation_deg)
+
+        def anchors_of(f: int, pose: Pose, sel: np.ndarray) -> Anchors:
+            return make_anchors(f, pose, full_cam, sol.points[sel], point_rms[sel], n_obs[sel], ang[sel],
+                                sol.rmse_final, 1.0 / sx)
+
+        anchors_mid = anchors_of(cluster.middle, sol.poses[cluster.middle],
+                                 reliable & obs_full[:, jm] if jm is not None else reliable)
+        # Every other posed frame of the cluster: window frames keep the points they
+        # observe; members (PnP-posed) get the window's points projected.
+        frame_anchors = {cluster.middle: anchors_mid}
+        for j, f in enumerate(track_frames):
+            if f in cluster.frames and f != cluster.middle and f in result_poses and f not in fixed:
+                frame_anchors[f] = anchors_of(f, result_poses[f], reliable & obs_full[:, j])
+        for f, p in members.items():
+            frame_anchors.setdefault(f, anchors_of(f, p, reliable))
         if self.work_dir is not None:
             save_anchors(self.work_dir / f"anchors_{cluster.id:04d}.npz", anchors_mid, full_cam,
                          sol.poses[cluster.middle])
@@ -416,6 +425,7 @@ class WindowSolver:
             fixed=sorted(fixed),
             fallback=False,
             camera=full_cam,
+            frame_anchors=frame_anchors,
         )
 
     # ------------------------------------------------------------------

@@ -19,6 +19,7 @@ STAGE_FLAGS = (
     ("--workers", "executor", "workers", int, "executor threads/processes"),
     ("--width", "depth_model", "width", int, "processing width of the depth model (pixels)"),
     ("--device", "depth_model", "device", str, "depth device: auto, cpu or cuda"),
+    ("--depth-frames", "depth_model", "frames", str, "frames given a depth map: middle (the paper), window or all"),
     ("--features", "matcher", "max_features", int, "features per frame"),
     ("--match-scale", "matcher", "downsample", float, "scale of the image used for features (0.5 = half)"),
     ("--match-width", "matcher", "max_width", int, "cap on the width of the image used for features (pixels)"),

@@ -121,6 +121,12 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
             fp = compare_dsm(est, ref, align="none", area=footprints_area(run_dir, est.crs))
             result["dsm_completeness_in_footprints"] = {"area": FOOTPRINTS_AREA, "completeness": fp["completeness"],
                                                         "n_reference_in_area": fp["n_reference_in_area"]}
+        from ..simulate.visibility import seen_completeness
+
+        names = {f.index: f.name for f in summary.frames}
+        fused = [names[r["frame"]] for r in summary.depth_maps if r["frame"] in names]
+        off = result["dsm_vs_truth"]["offset"]
+        result["dsm_completeness_of_seen"] = seen_completeness(est, sim, fused, (off["dx"], off["dy"]))
         result["gsd_m"] = sim.gsd
     poses_path = run_dir / "poses.json"
     if poses_path.exists():
@@ -146,6 +152,10 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
             fpc = result["dsm_completeness_in_footprints"]["completeness"]
             print(f"  DSM completeness {c['completeness'] * 100:.1f} % of the convex hull of the valid cells, "
                   f"{fpc * 100:.1f} % of the fused depth maps' footprints")
+        if "dsm_completeness_of_seen" in result:
+            sc = result["dsm_completeness_of_seen"]
+            print(f"                   {sc['completeness_of_seen'] * 100:.1f} % of the ground the {sc['frames']} "
+                  f"fused frames see (they see {sc['seen_fraction_of_truth'] * 100:.1f} % of the simulated area)")
         sh = result["dsm_shape_vs_truth"]
         print(f"  DSM shape        RMSE {sh['aligned']['rmse']:.3f} m, NMAD {sh['aligned']['nmad']:.3f} m, "
               f"95 % within {sh['aligned']['abs_p95']:.3f} m (after removing the georeferencing: "

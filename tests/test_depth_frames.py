@@ -1,0 +1,127 @@
+"""Depth maps for more frames of a cluster (``depth_model.frames``), and the completeness ceiling.
+
+The paper fuses one depth map per cluster (the middle frame); ground that
+buildings and trees hide from it stays empty. ``window`` adds the middle's
+two bundle-adjusted neighbours, ``all`` every posed member. On the simulated
+flight (GNSS noise 2 m / 3 m) the extra maps must be as accurate as the
+middle's and must fill the ground the middle frames cannot see.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from zedmap_gis.config import load_config
+from zedmap_gis.depth import depth_frames, load_depth
+from zedmap_gis.errors import ZedmapError
+from zedmap_gis.io.cog import read_raster
+from zedmap_gis.metrics import compare_dsm
+from zedmap_gis.model import BAStats, Cluster, Pose, Raster, WindowResult
+from zedmap_gis.plugins import load_registry
+from zedmap_gis.runner import Runner
+from zedmap_gis.simulate.visibility import seen_completeness
+
+
+def _run(sim, out, frames: str):
+    reg = load_registry()
+    over = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv), "camera": str(sim.camera_json)},
+            "depth_model": {"frames": frames}}
+    cfg = load_config(reg, None, over)
+    runner = Runner(cfg, reg, out)
+    summary = runner.run(sorted(sim.images))
+    return runner, summary
+
+
+@pytest.fixture(scope="module")
+def runs(sim_flight, tmp_path_factory):
+    return {mode: _run(sim_flight, tmp_path_factory.mktemp(f"frames_{mode}"), mode) for mode in ("middle", "window")}
+
+
+def _names(summary, records) -> list[str]:
+    names = {f.index: f.name for f in summary.frames}
+    return [names[r["frame"]] for r in records]
+
+
+def _offset(out, sim) -> tuple[float, float]:
+    off = compare_dsm(read_raster(out / "dsm.tif"), read_raster(sim.dsm), align="xyz")["offset"]
+    return off["dx"], off["dy"]
+
+
+def test_depth_frames_selection() -> None:
+    cluster = Cluster(id=0, frames=[10, 11, 12, 13, 14], window=[11, 12, 13], middle=12)
+    pose = Pose(np.eye(3), np.zeros(3))
+    result = WindowResult(cluster=0, poses={f: pose for f in (8, 9, 11, 12, 13)}, stats=BAStats("t", True),
+                          points=np.zeros((0, 3)), fixed=[8, 9], localized={10: pose, 14: pose})
+    assert depth_frames(cluster, result, "middle") == [12]
+    assert depth_frames(cluster, result, "window") == [12, 11, 13]
+    assert depth_frames(cluster, result, "all") == [12, 11, 13, 10, 14]
+    from zedmap_gis.depth import _partners
+
+    # One partner on each side, bundle-adjusted frames first (the pose anchor 9 before 10).
+    assert _partners(11, cluster, result) == [9, 12]
+    assert _partners(13, cluster, result) == [12, 14]
+    assert _partners(14, cluster, result) == [13, 12]
+
+
+def test_bad_frames_value_is_a_config_error(sim_flight) -> None:
+    with pytest.raises(ZedmapError, match="frames"):
+        load_config(load_registry(), None, {"input": {"images": str(sim_flight.images_dir)},
+                                            "depth_model": {"frames": "every"}})
+
+
+def test_window_mode_fuses_every_window_frame(runs, sim_flight) -> None:
+    runner, summary = runs["window"]
+    by_cluster: dict[int, list[int]] = {}
+    for r in summary.depth_maps:
+        by_cluster.setdefault(r["cluster"], []).append(r["frame"])
+    for c, w in zip(summary.clusters, summary.windows, strict=True):
+        expected = {f for f in c.window if f in w.poses}
+        assert set(by_cluster[c.id]) == expected, (c.id, by_cluster[c.id], expected)
+    # Every extra map is as accurate as the middle one (true depth, residual global scale removed).
+    for r in summary.depth_maps:
+        dm = load_depth(r["path"])
+        truth = np.load(sim_flight.depth[runner.frames[dm.frame].name])
+        assert truth.shape == dm.depth.shape
+        ok = np.isfinite(dm.depth) & np.isfinite(truth)
+        assert ok.mean() > 0.6, (r["path"], ok.mean())
+        ratio = dm.depth[ok] / truth[ok]
+        rel = np.abs(ratio / np.median(ratio) - 1.0)
+        assert np.median(rel) < 0.005 and np.mean(rel > 0.05) < 0.03, (r["path"], np.median(rel))
+
+
+def test_more_views_fill_what_the_middle_frames_cannot_see(runs, sim_flight) -> None:
+    """Over the ground the middle frames see, the window mode's DSM is more complete."""
+    _, s_mid = runs["middle"]
+    _, s_win = runs["window"]
+    middles = _names(s_mid, s_mid.depth_maps)
+    assert len(middles) == len(s_mid.clusters)
+    c_mid = seen_completeness(read_raster(s_mid.out_dir / "dsm.tif"), sim_flight, middles,
+                              _offset(s_mid.out_dir, sim_flight))
+    c_win = seen_completeness(read_raster(s_win.out_dir / "dsm.tif"), sim_flight, middles,
+                              _offset(s_win.out_dir, sim_flight))
+    print(f"completeness of the middle frames' ground: middle {c_mid['completeness_of_seen']:.3f}, "
+          f"window {c_win['completeness_of_seen']:.3f}")
+    assert c_mid["completeness_of_seen"] >= 0.90
+    assert c_win["completeness_of_seen"] >= c_mid["completeness_of_seen"] + 0.01
+    own = seen_completeness(read_raster(s_win.out_dir / "dsm.tif"), sim_flight, _names(s_win, s_win.depth_maps),
+                            _offset(s_win.out_dir, sim_flight))
+    assert own["seen_cells"] > c_win["seen_cells"]  # the neighbours see more ground
+    # ... some of it at the flight's ends, where no other frame sees it for stereo
+    # (measured 0.83 over all the window frames see, against 0.97 over the middles').
+    assert own["completeness_of_seen"] >= 0.80
+
+
+def test_seen_completeness_bounds(sim_flight) -> None:
+    """The truth itself is complete over what is seen; an empty DSM is not."""
+    from zedmap_gis.metrics.dsm import aggregate_max
+
+    names = sim_flight.frame_names[:3]
+    truth = aggregate_max(read_raster(sim_flight.dsm), 0.2)
+    full = seen_completeness(truth, sim_flight, names)
+    assert full["completeness_of_seen"] == pytest.approx(1.0)
+    assert 0.05 < full["seen_fraction_of_truth"] < 0.9  # three frames see part of the area, not all of it
+    empty = Raster(np.full_like(truth.data, -9999.0), truth.transform, truth.crs, -9999.0)
+    assert seen_completeness(empty, sim_flight, names)["completeness_of_seen"] == 0.0
+    more = seen_completeness(truth, sim_flight, sim_flight.frame_names[:6])
+    assert more["seen_cells"] > full["seen_cells"]
