@@ -294,12 +294,17 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
         for e in events:
             if e["event"] == "depth_done":
                 fused_at[e["cluster"]] = max(fused_at.get(e["cluster"], 0.0), wall0 + e["t"])
-        lat, lag = [], []
+        # The stream's last cluster closes only when the idle timeout ends the watch:
+        # its frames' latency measures that setting, so it is also reported without them.
+        end_clusters = {e["cluster"] for e in events if e["event"] == "cluster_closed" and "end" in e["reason"]}
+        lat, lat_live, lag = [], [], []
         for cluster, done in fused_at.items():
             for i in cluster_frames.get(cluster, []):
                 frame_name = index_name.get(i)
                 if frame_name in arrivals:
                     lat.append(done - arrivals[frame_name])
+                    if cluster not in end_clusters:
+                        lat_live.append(done - arrivals[frame_name])
             if closed_by.get(cluster) in arrivals:
                 lag.append(done - arrivals[closed_by[cluster]])
         row = {"experiment": "streaming", "dataset": name, "interval_s": args.interval, "frames": len(frames),
@@ -313,6 +318,10 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
         if lat:
             row.update(latency_median_s=statistics.median(lat), latency_p95_s=pct(lat, 0.95), latency_max_s=max(lat),
                        latency_over_interval_p95=pct(lat, 0.95) / args.interval)
+        if lat_live:
+            row.update(latency_excl_end_median_s=statistics.median(lat_live),
+                       latency_excl_end_p95_s=pct(lat_live, 0.95),
+                       latency_excl_end_over_interval_p95=pct(lat_live, 0.95) / args.interval)
         if lag:
             row.update(cluster_lag_median_s=statistics.median(lag), cluster_lag_p95_s=pct(lag, 0.95),
                        cluster_lag_over_interval_p95=pct(lag, 0.95) / args.interval)
@@ -430,10 +439,13 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
     st = [r for r in rows if r["experiment"] == "streaming" and "latency_p95_s" in r]
     if st:
         lines += ["| streaming | interval s | frames fused | frame latency median / p95 s | p95 / interval "
-                  "| lag after the cluster's last frame median / p95 s |", "|---|---|---|---|---|---|"]
+                  "| without the last cluster (closed by the idle timeout): median / p95 s, p95 / interval "
+                  "| lag after the cluster's last frame median / p95 s |", "|---|---|---|---|---|---|---|"]
         for r in st:
+            live = (f"{r['latency_excl_end_median_s']:.1f} / {r['latency_excl_end_p95_s']:.1f}, "
+                    f"{r['latency_excl_end_over_interval_p95']:.2f}" if "latency_excl_end_p95_s" in r else "")
             lines.append(f"| {r['dataset']} | {r['interval_s']} | {r['frames_fused']} | {r['latency_median_s']:.1f} / "
-                         f"{r['latency_p95_s']:.1f} | {r['latency_over_interval_p95']:.2f} | "
+                         f"{r['latency_p95_s']:.1f} | {r['latency_over_interval_p95']:.2f} | {live} | "
                          f"{r.get('cluster_lag_median_s', float('nan')):.1f} / "
                          f"{r.get('cluster_lag_p95_s', float('nan')):.1f} |")
         lines.append("")

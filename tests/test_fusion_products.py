@@ -823,28 +823,33 @@ def test_preview_rewrite_is_atomic(tmp_path: Path) -> None:
 
 
 def test_runner_preview_hook(tmp_path: Path) -> None:
-    """The runner writes previews every ``preview_every`` fused clusters, only in live mode."""
+    """The runner writes previews every ``preview_every`` fused maps, only in live mode, one at a time."""
     views = box_views(3, 15.0, 128, Similarity())
     registry = load_registry()
     fuser = registry.create("fuser", "tsdf", registry.get("fuser", "tsdf").impl.params_type(), None)
     events: list[str] = []
     fake = SimpleNamespace(
         config=SimpleNamespace(products=SimpleNamespace(preview_every=2, dsm_cell=0.0)),
-        live_previews=False, stages={"fuser": fuser}, _depth_records=[], _previews_done=0,
+        live_previews=False, stages={"fuser": fuser}, _depth_records=[], _previews_done=0, _maps_done=0,
+        _count_lock=threading.Lock(), _preview_lock=threading.Lock(),
         _fuse_lock=threading.Lock(), _solver=None, out_dir=tmp_path,
         local_frame=LocalFrame(crs=None, origin=np.zeros(3), georeferenced=False, metric=True),
         log=lambda event, **kw: events.append(event), timer=SimpleNamespace(add=lambda *a, **k: None),
     )
-    for k, v in enumerate(views):
+    fake._write_previews = lambda: Runner._write_previews(fake)
+    for v in views:
         fuser.integrate(v)
-        fake._depth_records.append({"cluster": k})
+        fake._maps_done += 1
         Runner._maybe_write_previews(fake)
         assert not (tmp_path / "preview_dsm.tif").exists()  # not live: nothing written
     fake.live_previews = True
-    fake._depth_records = [{"cluster": 0}]
+    fake._maps_done = 1
     Runner._maybe_write_previews(fake)
     assert not (tmp_path / "preview_dsm.tif").exists()  # 1 < preview_every
-    fake._depth_records.append({"cluster": 1})
+    fake._maps_done = 2
+    with fake._preview_lock:  # another thread is writing one: this one leaves it
+        Runner._maybe_write_previews(fake)
+    assert not (tmp_path / "preview_dsm.tif").exists()
     Runner._maybe_write_previews(fake)
     assert (tmp_path / "preview_dsm.tif").is_file() and (tmp_path / "preview_ortho.tif").is_file()
     assert events == ["preview_written"]

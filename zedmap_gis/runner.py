@@ -182,6 +182,9 @@ class Runner:
         self._finished = False
         self.live_previews = False  # set by ``zedmap watch``: rewrite DSM/ortho previews while mapping
         self._previews_done = 0
+        self._maps_done = 0  # depth maps fused (any thread)
+        self._count_lock = threading.Lock()
+        self._preview_lock = threading.Lock()
 
         self.context = StageContext(out_dir=self.out_dir, log=self.log, config=config.to_dict())
         self.clusterer = Clusterer(
@@ -460,7 +463,13 @@ class Runner:
         return self._finish_depth(cluster, depth, time.monotonic() - t)
 
     def _finish_depth(self, cluster: Cluster, depth: Any, t_depth: float) -> dict[str, Any]:
-        """Save a cluster's depth map and fuse it; returns the record of the cluster."""
+        """Save a cluster's depth map and fuse it; returns the record of the depth map.
+
+        Runs where the map was made (an executor thread, or the main thread for
+        out-of-process workers), so ``depth_done`` is logged, and a live preview
+        written when due, as soon as the map is fused rather than when the main
+        thread next looks (at the next frame).
+        """
         from .depth import save_depth
 
         depth.cluster = cluster.id
@@ -475,6 +484,10 @@ class Runner:
                 self.stages["fuser"].integrate(depth)
             record["fusion_seconds"] = time.monotonic() - t
             self.timer.add("fusion", record["fusion_seconds"], cluster.id)
+        self.log("depth_done", **record)
+        with self._count_lock:
+            self._maps_done += 1
+        self._maybe_write_previews()
         return record
 
     def _collect_finished(self, wait: bool = False) -> None:
@@ -497,27 +510,36 @@ class Runner:
                          message=f"cluster {cluster.id}: depth/fusion failed ({type(exc).__name__}: {exc})")
                 continue
             self._depth_records.append(record)
-            self.log("depth_done", **record)
             self.log("cluster_timings", cluster=cluster.id,
                      seconds={k: round(v, 4) for k, v in self.timer.per_cluster.get(cluster.id, {}).items()})
             self.progress.update("depth", 1, f"cluster {cluster.id}")
         self._futures = remaining
-        self._maybe_write_previews()
 
     def _maybe_write_previews(self) -> None:
         """Live ``preview_dsm.tif``/``preview_ortho.tif`` every ``products.preview_every`` fused clusters.
 
         Only with :attr:`live_previews` (``zedmap watch``); the fuser's snapshot is
         taken under the fusion lock; files are replaced atomically; a failure is
-        logged and never stops the run.
+        logged and never stops the run. Called by whichever thread fused a map:
+        one preview is written at a time, and a thread that finds one being
+        written leaves it to that one.
         """
         every = self.config.products.preview_every
         if not self.live_previews or every <= 0 or "fuser" not in self.stages:
             return
-        due = len(self._depth_records) // every
-        if due <= self._previews_done:
+        if not self._preview_lock.acquire(blocking=False):
             return
-        self._previews_done = due
+        try:
+            with self._count_lock:
+                due = self._maps_done // every
+            if due <= self._previews_done:
+                return
+            self._previews_done = due
+            self._write_previews()
+        finally:
+            self._preview_lock.release()
+
+    def _write_previews(self) -> None:
         from .products.preview import write_previews
 
         t = time.monotonic()
@@ -532,7 +554,7 @@ class Runner:
                      message=f"live preview failed ({type(exc).__name__}: {exc})")
             return
         self.timer.add("previews", time.monotonic() - t)
-        self.log("preview_written", clusters=len(self._depth_records), points=len(cloud.points),
+        self.log("preview_written", maps=self._maps_done, points=len(cloud.points),
                  paths=[str(p) for p in paths])
 
     # ------------------------------------------------------------------
