@@ -147,3 +147,19 @@ def test_real_flights_ingest_and_cluster(dataset: str, tmp_path: Path) -> None:
         pytest.skip("GDAL/OGR (python3-gdal) not installed: GeoJSON checked structurally only")
     assert len(ogr) == n and all(o["type"] == "POLYGON" and o["area"] > 0 for o in ogr)
     assert {o["props"]["cluster"] for o in ogr} == {c["id"] for c in clusters}
+
+
+def test_demo_maps_the_simulated_flight_and_reports_its_accuracy(tmp_path: Path) -> None:
+    """The README's main command, on a smaller flight: products exist and the accuracy is real."""
+    proc = zedmap("demo", "-o", str(tmp_path / "demo"), "--frames", "6", "--strips", "1", "--width", "640")
+    assert proc.returncode == 0, proc.stderr
+    assert "accuracy against the simulator's ground truth" in proc.stdout
+    acc = json.loads((tmp_path / "demo" / "demo_accuracy.json").read_text())
+    for name in ("dsm.tif", "ortho.tif", "points.laz", "report.html"):
+        assert (tmp_path / "demo" / "map" / name).is_file(), name
+    assert acc["poses"]["relative_rmse_m"] < 0.1  # metres after a similarity, 60 m up
+    assert acc["dsm_shape_vs_truth"]["aligned"]["nmad"] < 3 * acc["gsd_m"]
+    seen = acc["dsm_completeness_of_seen"]
+    assert seen["frames"] >= 1 and seen["seen_cells"] > 1000
+    assert seen["completeness_of_seen"] > 0.8
+    assert acc["markers"]["separations"]["n_pairs"] >= 1

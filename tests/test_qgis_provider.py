@@ -46,7 +46,7 @@ def test_run_command_flags() -> None:
     cmd = commands.run_command(
         "/x/zedmap", "/data/images", "/data/out", gnss="/data/g.csv", camera="/data/c.json",
         markers="/data/gcp_list.txt", matcher="orb", ba="scipy", depth="stereo", fuser="tsdf",
-        width=512, dsm_cell=0.25, crs="EPSG:32633",
+        width=512, dsm_cell=0.25, crs="EPSG:32633", depth_frames="window",
     )
     assert cmd[:6] == ["/x/zedmap", "run", "/data/images", "-o", "/data/out", "--progress"]
     assert cmd[6] == "json"
@@ -54,11 +54,11 @@ def test_run_command_flags() -> None:
     assert pairs == {
         "--gnss": "/data/g.csv", "--camera": "/data/c.json", "--markers": "/data/gcp_list.txt",
         "--matcher": "orb", "--ba": "scipy", "--depth": "stereo", "--fuser": "tsdf",
-        "--width": "512", "--dsm-cell": "0.25", "--crs": "EPSG:32633",
+        "--width": "512", "--dsm-cell": "0.25", "--crs": "EPSG:32633", "--depth-frames": "window",
     }
     # optional files left out, automatic CRS: no flags
     for crs in (None, "", "auto", "  "):
-        short = commands.run_command("zedmap", "i", "o", width=1024, dsm_cell=0.0, crs=crs)
+        short = commands.run_command("zedmap", "i", "o", width=1024, dsm_cell=0.0, crs=crs, depth_frames="middle")
         assert short == ["zedmap", "run", "i", "-o", "o", "--progress", "json", "--width", "1024",
                          "--dsm-cell", "0"]
 
@@ -70,12 +70,13 @@ def test_run_command_matches_the_cli_parser() -> None:
     cmd = commands.run_command(
         ZEDMAP, "imgs", "out", gnss="g.csv", camera="c.json", markers="m.txt", config="c.toml",
         matcher="sift", ba="scipy", depth="stereo", fuser="tsdf", width=640, dsm_cell=0.5, crs="EPSG:25833",
+        depth_frames="all",
     )
     args = build_parser().parse_args(cmd[1:])
     assert (args.command, str(args.images), str(args.output), args.progress) == ("run", "imgs", "out", "json")
     assert (args.gnss, args.camera, args.markers, str(args.config)) == ("g.csv", "c.json", "m.txt", "c.toml")
     assert (args.matcher, args.ba, args.depth, args.fuser) == ("sift", "scipy", "stereo", "tsdf")
-    assert (args.width, args.dsm_cell, args.crs) == (640, 0.5, "EPSG:25833")
+    assert (args.width, args.dsm_cell, args.crs, args.depth_frames) == (640, 0.5, "EPSG:25833", "all")
 
     ev = commands.evaluate_command(ZEDMAP, "d.tif", reference="r.tif", align="xyz", window=5, area="extent",
                                    output_json="q.json")
@@ -500,6 +501,9 @@ def test_qgis_reconstruct_enums_come_from_zedmap_plugins(qgis_env: dict) -> None
         block = block.split("Acceptable values")[0]
         listed = [line.split(": ", 1)[1].strip() for line in block.splitlines() if line.strip().startswith("- ")]
         assert listed == available.options(stage), (param, block)
+    block = text[text.index("\nDEPTH_FRAMES:"):].split("\n\n")[0].split("Acceptable values")[0]
+    listed = [line.split(": ", 1)[1].strip() for line in block.splitlines() if line.strip().startswith("- ")]
+    assert listed == ["middle", "window", "all"], block
 
 
 @qgis

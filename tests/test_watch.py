@@ -9,6 +9,7 @@ import time
 from datetime import datetime, timedelta
 from pathlib import Path
 
+import pytest
 from synthetic_images import write_jpeg
 
 ZEDMAP = str(Path(sys.executable).with_name("zedmap"))
@@ -64,7 +65,9 @@ def test_watch_processes_frames_as_they_arrive(tmp_path: Path) -> None:
     assert (out / "clusters.geojson").exists()
 
 
-def test_watch_finalizes_on_interrupt(tmp_path: Path) -> None:
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_watch_finalizes_on_interrupt(tmp_path: Path, signame: str) -> None:
+    """Ctrl-C, or SIGTERM (``kill``), ends the watch with the products of the frames so far."""
     import signal
 
     live = tmp_path / "incoming"
@@ -78,6 +81,9 @@ def test_watch_finalizes_on_interrupt(tmp_path: Path) -> None:
         [ZEDMAP, "watch", str(live), "-o", str(out), "--stop-after", "clusters", "--flight-height", "60",
          "--idle-timeout", "0", "--poll", "0.2"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # A test run started in the background (``pytest &``) ignores SIGINT, and a child
+        # inherits that: give it the default, as an interactive terminal would.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     log = out / "run_log.jsonl"
     deadline = time.monotonic() + 60
@@ -85,8 +91,16 @@ def test_watch_finalizes_on_interrupt(tmp_path: Path) -> None:
         if log.exists() and log.read_text().count('"frame_ingested"') == 4:
             break
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _stdout, stderr = proc.communicate(timeout=60)
+    proc.send_signal(getattr(signal, signame))
+    try:
+        _stdout, stderr = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:  # say where it hangs before failing
+        status = Path(f"/proc/{proc.pid}/status").read_text()
+        dump = subprocess.run([str(Path(sys.executable).with_name("py-spy")), "dump", "--pid", str(proc.pid)],
+                              capture_output=True, text=True)
+        proc.kill()
+        proc.communicate()
+        pytest.fail(f"watch did not finish after {signame}\n{status}\n{dump.stdout}\n{dump.stderr}")
     assert proc.returncode == 0, stderr
     assert "interrupted" in stderr
     summary = json.loads((out / "run_summary.json").read_text())

@@ -54,9 +54,11 @@ def run_command(
     width: int | None = None,
     dsm_cell: float | None = None,
     crs: str | None = None,
+    depth_frames: str | None = None,
     extra: Sequence[str] = (),
 ) -> list[str]:
-    """``zedmap run IMAGES -o OUT --progress json [...]``."""
+    """``zedmap run IMAGES -o OUT --progress json [...]``; ``depth_frames`` is left out for the
+    default (``middle``)."""
     cmd = [exe, "run", str(images), "-o", str(output), *PROGRESS]
     for flag, value in (("--config", config), ("--gnss", gnss), ("--camera", camera), ("--markers", markers)):
         if value:
@@ -68,6 +70,8 @@ def run_command(
         cmd += ["--width", number(int(width))]
     if dsm_cell is not None:
         cmd += ["--dsm-cell", number(dsm_cell)]
+    if depth_frames and depth_frames != "middle":
+        cmd += ["--depth-frames", str(depth_frames)]
     crs = normalise_crs(crs)
     if crs:
         cmd += ["--crs", crs]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from typing import Any
 
@@ -16,7 +17,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser(
         "watch",
         parents=[common],
-        help="map frames as they appear in a folder, until idle or interrupted",
+        help="map frames as they appear in a folder, until idle or interrupted (Ctrl-C or SIGTERM)",
         description=(
             "Watch a folder and process each new image once its write has finished. Clusters are "
             "processed as soon as they close; DSM/ortho previews are rewritten every few clusters. "
@@ -50,6 +51,7 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     runner.prefetch_features = True
     progress.start("frames", None, "frames")
     runner.start_progress()
+    previous = _stop_on_sigterm()
     try:
         for path in source.paths(args.images):
             runner.feed(path)
@@ -59,6 +61,21 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
             print("zedmap: interrupted: finalizing the products of the frames so far", file=sys.stderr)
     finally:
         progress.finish("frames")
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     summary = runner.finish()
     print_summary(summary, args.quiet)
     return 0
+
+
+def _stop_on_sigterm() -> Any:
+    """Make SIGTERM (``kill PID``, a service manager's stop) end the watch like Ctrl-C does:
+    the products of the frames so far are finalized. Returns the previous handler (None
+    when not in the main thread, where Python cannot install one)."""
+    def stop(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        return signal.signal(signal.SIGTERM, stop)
+    except ValueError:
+        return None

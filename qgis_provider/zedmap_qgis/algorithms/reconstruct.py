@@ -48,6 +48,8 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
     MARKERS = "MARKERS"
     WIDTH = "WIDTH"
     DSM_CELL = "DSM_CELL"
+    DEPTH_FRAMES = "DEPTH_FRAMES"
+    DEPTH_FRAME_OPTIONS = ("middle", "window", "all")
     CRS = "CRS"
     CONFIG = "CONFIG"
     OUTPUT_FOLDER = "OUTPUT_FOLDER"
@@ -80,6 +82,9 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
             "Output CRS: leave it unset for the UTM zone of the first GNSS fix.",
             "Processing width: the width in pixels at which depth is computed. "
             "DSM cell size: metres, 0 for about twice the ground sampling distance.",
+            "Depth maps per cluster (advanced): <i>middle</i> (the method's: one per cluster), <i>window</i> "
+            "(also the middle frame's two neighbours) or <i>all</i> (every frame of the cluster). More depth "
+            "maps fill ground hidden beside buildings and trees, at one depth map's time per extra frame.",
             "The stage choices below are what the installed zedmap reports as available (<i>zedmap plugins</i>); "
             "with qgis_process give them by name, e.g. --MATCHER=orb --DEPTH=stereo.",
         ]
@@ -114,6 +119,11 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
             defaultValue=0.0, minValue=0.0))
         self.addParameter(QgsProcessingParameterCrs(
             self.CRS, self.tr("Output CRS (unset: automatic UTM zone)"), optional=True))
+        frames = QgsProcessingParameterEnum(
+            self.DEPTH_FRAMES, self.tr("Depth maps per cluster"), options=list(self.DEPTH_FRAME_OPTIONS),
+            defaultValue="middle", usesStaticStrings=True)
+        frames.setFlags(frames.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
+        self.addParameter(frames)
         cfg = QgsProcessingParameterFile(
             self.CONFIG, self.tr("Configuration file (TOML, YAML or JSON)"),
             fileFilter="Configuration (*.toml *.yaml *.yml *.json);;All files (*)", optional=True)
@@ -143,6 +153,7 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
             width=self.parameterAsInt(parameters, self.WIDTH, context),
             dsm_cell=self.parameterAsDouble(parameters, self.DSM_CELL, context),
             crs=crs,
+            depth_frames=self.parameterAsEnumString(parameters, self.DEPTH_FRAMES, context),
         )
         feedback.pushInfo(f"output CRS: {crs or 'automatic'}")
         cli.run(cmd, feedback)
