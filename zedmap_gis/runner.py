@@ -392,9 +392,13 @@ class Runner:
             return
         solver = self._window_solver()
         previous = self.windows[-1] if self.windows else None
+        # With middle-frame depth only, the members' PnP poses are not needed for
+        # depth: they are found while the depth map is being made.
+        defer = self.stop_after in ("depth", "all") and getattr(
+            self.config.depth_model.params, "frames", "middle") == "middle"
         self.timer.current = cluster.id
         try:
-            result = solver.solve(cluster, self.frames, self._flight_camera, previous)
+            result = solver.solve(cluster, self.frames, self._flight_camera, previous, defer_members=defer)
         finally:
             self.timer.current = None
         self.windows.append(result)
@@ -405,6 +409,12 @@ class Runner:
         if self.stop_after == "ba":
             return
         self._futures.extend((cluster, fut) for fut in self._submit_depth(cluster, result))
+        if defer:
+            self.timer.current = cluster.id
+            try:
+                solver.localize_pending()
+            finally:
+                self.timer.current = None
 
     def _update_from_window(self, result: WindowResult) -> None:
         """Ground level and camera heading offset learnt from the newest window."""

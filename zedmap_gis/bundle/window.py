@@ -103,6 +103,7 @@ class WindowSolver:
         self._kp_pid: dict[int, np.ndarray] = {}
         self._posed: dict[int, Pose] = {}
         self._camera: CameraModel | None = None
+        self._pending: tuple[Any, ...] | None = None  # members of the last window still to pose
         self._heading_offset: float | None = None
 
     # ------------------------------------------------------------------
@@ -150,8 +151,17 @@ class WindowSolver:
         frames: dict[int, Frame],
         camera: CameraModel,
         previous: WindowResult | None,
+        defer_members: bool = False,
     ) -> WindowResult:
-        """Bundle-adjust ``cluster.window`` with the previous window's last frames fixed."""
+        """Bundle-adjust ``cluster.window`` with the previous window's last frames fixed.
+
+        The cluster's other members are then posed by PnP on the window's
+        tie-points (``localized``, with their anchors and GNSS fixes for the
+        georeference). With ``defer_members`` that step waits for
+        :meth:`localize_pending`, so that a caller can hand the middle frame's
+        depth to another thread first; the result is completed in place.
+        """
+        self.localize_pending()  # a previous window's members come first
         t_start = time.perf_counter()
         if self._camera is None:
             self._camera = camera
@@ -367,11 +377,6 @@ class WindowSolver:
                 self._observe_georef(frames[f], p)
         self._remember(track_frames, kp_idx[pts_idx], sol.points, carried[pts_idx], anchors,
                        feats, result_poses, window)
-        t = time.perf_counter()
-        members = self._localize_members(cluster, frames, full_cam, result_poses)
-        self.timer("localize", time.perf_counter() - t)
-        for f, p in members.items():
-            self._observe_georef(frames[f], p)
         self._update_georef()
         self._learn_heading(frames, result_poses)
 
@@ -401,8 +406,6 @@ class WindowSolver:
         for j, f in enumerate(track_frames):
             if f in cluster.frames and f != cluster.middle and f in result_poses and f not in fixed:
                 frame_anchors[f] = anchors_of(f, result_poses[f], reliable & obs_full[:, j])
-        for f, p in members.items():
-            frame_anchors.setdefault(f, anchors_of(f, p, reliable))
         if self.work_dir is not None:
             save_anchors(self.work_dir / f"anchors_{cluster.id:04d}.npz", anchors_mid, full_cam,
                          sol.poses[cluster.middle])
@@ -413,10 +416,10 @@ class WindowSolver:
             colors = np.zeros((len(sol.points), 3), np.uint8)
             colors[rows >= 0] = mid_feat.colors[rows[rows >= 0]]
         stats.seconds = time.perf_counter() - t_start
-        return WindowResult(
+        result = WindowResult(
             cluster=cluster.id,
             poses=result_poses,
-            localized=members,
+            localized={},
             stats=stats,
             points=sol.points,
             point_colors=colors,
@@ -427,6 +430,28 @@ class WindowSolver:
             camera=full_cam,
             frame_anchors=frame_anchors,
         )
+        self._pending = (result, cluster, frames, lambda f, p: anchors_of(f, p, reliable))
+        if not defer_members:
+            self.localize_pending()
+        return result
+
+    def localize_pending(self) -> None:
+        """Pose the last solved window's other cluster members (see :meth:`solve`): PnP poses
+        into ``result.localized``, their anchors into ``result.frame_anchors``, their GNSS
+        fixes into the georeference. Does nothing when nothing is pending."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        result, cluster, frames, member_anchors = pending
+        t = time.perf_counter()
+        members = self._localize_members(cluster, frames, result.camera, result.poses)
+        self.timer("localize", time.perf_counter() - t)
+        for f, p in members.items():
+            self._observe_georef(frames[f], p)
+            result.frame_anchors.setdefault(f, member_anchors(f, p))
+        if members:
+            self._update_georef()
+        result.localized = members
 
     # ------------------------------------------------------------------
     def _localize_members(
