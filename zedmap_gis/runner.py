@@ -394,8 +394,7 @@ class Runner:
         previous = self.windows[-1] if self.windows else None
         # With middle-frame depth only, the members' PnP poses are not needed for
         # depth: they are found while the depth map is being made.
-        defer = self.stop_after in ("depth", "all") and getattr(
-            self.config.depth_model.params, "frames", "middle") == "middle"
+        defer = self.stop_after in ("depth", "all") and self._depth_frames_mode == "middle"
         self.timer.current = cluster.id
         try:
             result = solver.solve(cluster, self.frames, self._flight_camera, previous, defer_members=defer)
@@ -415,6 +414,11 @@ class Runner:
                 solver.localize_pending()
             finally:
                 self.timer.current = None
+
+    @property
+    def _depth_frames_mode(self) -> str:
+        """``depth_model.frames`` (``"middle"`` for parameters of a backend that lack it)."""
+        return getattr(self.config.depth_model.params, "frames", "middle")
 
     def _update_from_window(self, result: WindowResult) -> None:
         """Ground level and camera heading offset learnt from the newest window."""
@@ -456,7 +460,7 @@ class Runner:
 
         executor = self.stages["executor"]
         sc = self.config.depth_model
-        which = depth_frames(cluster, result, getattr(sc.params, "frames", "middle"))
+        which = depth_frames(cluster, result, self._depth_frames_mode)
         if getattr(executor, "in_process", True):
             return [executor.submit(self._depth_task, cluster, result, f) for f in which]
         from .tasks import predict_depth
