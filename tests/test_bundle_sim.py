@@ -107,9 +107,12 @@ def test_anchor_depth_against_true_depth(ba_run, sim_flight) -> None:
         assert np.all(z["sigma"] > 0) and np.median(z["sigma"] / z["depth"]) < 0.01
 
 
-def test_anchor_depth_metric_on_a_four_strip_flight(tmp_path_factory) -> None:
+def test_anchor_depth_metric_and_no_drift_on_a_four_strip_flight(tmp_path_factory) -> None:
     """On a 40-frame, 4-strip flight the GNSS-derived scale is good enough for metric anchors
-    within 0.5 % of the true depth (the 16-frame flight above is limited to about 1 %)."""
+    within 0.5 % of the true depth (the 16-frame flight above is limited to about 1 %), and
+    the pose chain does not drift over its 9 clusters and three strip changes. (With the
+    carried tie-points held fixed in anchored windows, this flight's last cluster was 7.9 cm
+    off against 3.6 cm for the first.)"""
     from zedmap_gis.simulate import SimParams, simulate
 
     sim = simulate(tmp_path_factory.mktemp("sim40"), SimParams(frames=40, strips=4, width=1024, height=768, seed=3))
@@ -120,16 +123,22 @@ def test_anchor_depth_metric_on_a_four_strip_flight(tmp_path_factory) -> None:
     runner = Runner(cfg, reg, out, stop_after="ba")
     summary = runner.run(sorted(sim.images))
     georef, _ = runner._solver.final_georef()
-    est, tru = [], []
+    est, tru, win = [], [], []
     for w in summary.windows:
         assert not w.fallback and w.stats.rmse_final <= 0.5
         for f, pose in {**w.poses, **w.localized}.items():
             if f not in w.fixed:
                 est.append(runner.local_frame.to_crs(georef.apply_pose(pose).C[None])[0])
                 tru.append(sim.poses[runner.frames[f].name].C)
-    est, tru = np.array(est), np.array(tru)
+                win.append(w.cluster)
+    est, tru, win = np.array(est), np.array(tru), np.array(win)
     s, R, t = similarity_transform(est, tru)
-    assert np.sqrt(np.mean(np.sum((s * est @ R.T + t - tru) ** 2, axis=1))) <= 0.001 * 60.0
+    err = np.linalg.norm(s * est @ R.T + t - tru, axis=1)
+    assert np.sqrt(np.mean(err**2)) <= 0.001 * 60.0
+    assert len(set(win)) >= 8
+    e_first = np.sqrt(np.mean(err[win == win.min()] ** 2))
+    e_last = np.sqrt(np.mean(err[win == win.max()] ** 2))
+    assert e_last <= max(e_first, 0.0005 * 60.0), (e_first, e_last)
     for path in sorted(Path(out, "work").glob("anchors_*.npz")):
         z = np.load(path)
         truth = np.load(sim.depth[runner.frames[int(z["frame"])].name])

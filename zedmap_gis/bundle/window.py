@@ -8,8 +8,10 @@ For each closed cluster, :class:`WindowSolver`:
    seen in the anchor frames (which carries scale and orientation over), or,
    for the first window or after a break in the chain, from a two-view
    reconstruction aligned to GNSS and the gravity direction;
-3. solves the Huber-robust BA with the chosen backend: anchor frames and
-   carried tie-points fixed, GNSS camera-centre priors on the others, a
+3. solves the Huber-robust BA with the chosen backend: anchor frames fixed
+   (the carried tie-points too when one anchor alone, or a refined focal
+   length, leaves the gauge weak; otherwise they are re-adjusted), GNSS
+   camera-centre priors on the others, a
    gravity prior on the tilt when nothing is fixed, shared intrinsics refined
    when they were only guessed from EXIF; outlier observations are removed
    and the window solved again;
@@ -294,6 +296,16 @@ class WindowSolver:
         elif not fixed and not priors:
             fixed = {track_frames[0]}
         refine = self._refine_names(camera, anchored=bool(anchors))
+        # Two or more fixed poses hold the gauge (position, orientation, scale) on
+        # their own: the carried tie-points then start from their old positions but
+        # are re-adjusted with the new views. Held fixed, their triangulation errors
+        # from the earlier window bend the chain (simulated 40-frame 4-strip flights:
+        # camera-centre RMSE 6.2 -> 4.0 cm, last cluster 10.6 -> 4.3 cm). They stay
+        # fixed with a single anchor pose (the scale would be free) and while the
+        # focal length is refined: over flat ground, focal length and the new frames'
+        # heights trade off once the points may move, and LM creeps along that
+        # direction without converging (two of Brighton's windows at 1200 px).
+        hold_pts = fixed_pts & ((len(fixed) < 2) | ("f" in refine))
         problem = BAProblem(
             camera=cam_m,
             poses={f: poses[f] for f in track_frames if f in poses},
@@ -306,7 +318,7 @@ class WindowSolver:
             huber_px=self.params.huber_px,
             max_iterations=self.params.max_iterations,
             refine_intrinsics=refine,
-            fixed_points=fixed_pts[pts_idx],
+            fixed_points=hold_pts[pts_idx],
             axis_priors=axis_priors,
         )
         t = time.perf_counter()
@@ -570,6 +582,7 @@ class WindowSolver:
             sel = carried_ok & (gid < 0) & (rows >= 0) & (rows < len(lut))
             gid[sel] = lut[rows[sel]]
         new = gid < 0
+        self._map_xyz[gid[~new]] = points[~new]  # re-adjusted carried points move
         start = len(self._map_xyz)
         gid[new] = start + np.arange(int(new.sum()))
         self._map_xyz = np.vstack([self._map_xyz, points[new]])
