@@ -652,7 +652,7 @@ class Runner:
         from .products import build_products
 
         t = time.monotonic()
-        cloud = self.stages["fuser"].finalize()
+        fused = [self.stages["fuser"].finalize()]  # handed on below without a reference here
         self.timer.add("fusion_finalize", time.monotonic() - t)
         georef, georef_stats = (
             self._solver.final_georef() if self._solver is not None else (None, {"status": "no BA"})
@@ -660,7 +660,7 @@ class Runner:
         self.log("georeference", **georef_stats)
         t = time.monotonic()
         products = build_products(
-            cloud=cloud,
+            cloud=fused.pop(),
             georef=georef,
             georef_stats=georef_stats,
             depth_records=self._depth_records,

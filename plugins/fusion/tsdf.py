@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import threading
 import time
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -200,7 +201,7 @@ class TSDFFuser:
         self.release_distance: float | None = None  # metres; None = never
         self._grids: dict[tuple[Any, ...], _PinholeGrid] = {}
         self._released: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self._final: PointCloud | None = None
+        self._final: weakref.ref[PointCloud] | None = None
         self._touched: dict[int, int] = {}  # packed block key -> index of the last map touching it
         self._released_points = 0
         self._released_blocks = 0
@@ -512,12 +513,17 @@ class TSDFFuser:
         """The final fused cloud (model frame, float64 metres, RGB, normals, ``info``).
 
         The voxel grid and the released-point buffer are freed: the cloud is
-        all that is left (asking again returns the same cloud)."""
+        all that is left, and the fuser keeps only a weak reference to it, so
+        that the caller decides when its memory goes. Asking again returns
+        the same cloud while the caller still holds it."""
         with self._lock:
             if self._final is not None:
-                return self._final
+                cloud = self._final()
+                if cloud is None:
+                    raise RuntimeError("tsdf: finalize() was called before and its cloud has been released")
+                return cloud
             cloud = self._cloud()
-            self._final = cloud
+            self._final = weakref.ref(cloud)
             self._vbg, self._released, self._touched = None, [], {}
             self._log("fusion_done", points=len(cloud.points), maps=self._maps,
                       voxel_size=self.voxel_size, peak_active_blocks=self._peak_blocks,

@@ -161,7 +161,8 @@ def build_products(
 ) -> Products:
     """Georeference the fused cloud and make the DSM, count raster, true ortho and camera status.
 
-    ``cloud`` is the fuser's model-frame cloud; ``georef`` maps model to the
+    ``cloud`` is the fuser's model-frame cloud (not kept: a caller that passes
+    its only reference lets it go once it is converted); ``georef`` maps model to the
     local project frame (``None`` = identity); ``depth_records`` the runner's
     records (``path`` of each ``work/depth_XXXX.npz``). ``config`` is the
     run's :class:`~zedmap_gis.config.RunConfig` (``products.dsm_cell`` metres,
@@ -192,6 +193,7 @@ def build_products(
     products.cloud = local
     s = georef.s
     fusion = dict(cloud.info)
+    del cloud  # the model-frame copy is freed here unless the caller still holds it
     fusion["points_fused"] = fusion["points"] = len(local.points)
     if fusion.get("voxel_size"):
         fusion["voxel_size_local_m"] = float(fusion["voxel_size"]) * s
@@ -233,8 +235,10 @@ def build_products(
                                info=local.info)
             products.cloud = local
             fusion["points"] = len(local.points)
-        grid = build_grid(pts_crs[keep], cell, warn)
-        H, count = rasterize_max(pts_crs[keep], grid)
+            pts_crs = pts_crs[keep]
+        grid = build_grid(pts_crs, cell, warn)
+        H, count = rasterize_max(pts_crs, grid)
+        del pts_crs
         products.dsm, products.dsm_count = dsm_rasters(H, count, grid, crs, tags)
         valid = np.isfinite(H)
         H_local = H - float(local_frame.origin[2])

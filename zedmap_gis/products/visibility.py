@@ -124,16 +124,36 @@ def visibility_filter(
         for k in totals:
             totals[k] += counts[k]
     del results
-    xyz = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3))
-    rgb = None if any(p[1] is None for p in parts) or not parts else np.concatenate([p[1] for p in parts])
-    nrm = None if any(p[2] is None for p in parts) or not parts else np.concatenate([p[2] for p in parts])
-    key = np.concatenate(keys) if keys else np.zeros(0, np.int64)
+    # A sample supporting points in two tiles is kept once (its first occurrence).
+    # The output is gathered one attribute at a time, each tile's part released as
+    # soon as it is copied: the peak is the tiles' parts plus one attribute.
+    bounds = np.cumsum([0] + [len(p[0]) for p in parts])
+    sel = None
     if refine != "none" and len(tiles) > 1:
-        _, first = np.unique(key, return_index=True)  # a sample supporting points in two tiles
-        first = np.sort(first)
-        xyz = xyz[first]
-        rgb = None if rgb is None else rgb[first]
-        nrm = None if nrm is None else nrm[first]
+        key = np.concatenate(keys)
+        keys.clear()
+        sel = np.zeros(len(key), bool)
+        sel[np.unique(key, return_index=True)[1]] = True
+        del key
+
+    def gather(tile_parts: list[list[Any]], j: int, empty: np.ndarray | None) -> np.ndarray | None:
+        if not tile_parts:
+            return empty
+        if any(p[j] is None for p in tile_parts):
+            return None
+        chunks = []
+        for i, p in enumerate(tile_parts):
+            a = p[j]
+            chunks.append(a if sel is None else a[sel[bounds[i]:bounds[i + 1]]])
+            p[j] = None
+        return np.concatenate(chunks)
+
+    lists = [list(p) for p in parts]
+    parts.clear()
+    xyz = gather(lists, 0, np.zeros((0, 3)))
+    rgb = gather(lists, 1, None)
+    nrm = gather(lists, 2, None)
+    del lists
     out = PointCloud(points=xyz, colors=rgb, normals=nrm, info=cloud.info)
     stats = {
         "views": n_views,
