@@ -20,6 +20,7 @@ from zedmap_gis.metrics import (
     evaluate_markers,
     nmad,
     parse_gcp_list,
+    perfect_dsm,
     read_poses,
     separation_errors,
 )
@@ -224,6 +225,33 @@ def test_reference_errors():
         compare_dsm(ref, ref, align="bogus")
 
 
+def test_perfect_dsm_is_the_floor_of_the_comparison():
+    """A flawless DSM on a coarser, offset grid: max-per-cell values, exact on flat ground, and a
+    non-zero RMSE only from the cells that straddle the building's walls."""
+    fine = 0.05
+    z = np.zeros((400, 400))
+    z[100:300, 120:260] = 10.0  # a 7 m x 10 m flat-roofed building, 10 m high
+    ref = raster(z, cell=fine)
+    coarse = 0.2
+    like = raster(np.zeros((95, 95)), cell=coarse, x0=500000.0 + 0.37 * coarse, y0=5000000.0 + 0.21 * coarse)
+    like.data[0, :3, :3] = -9999.0  # cells the estimate lacks stay empty
+    p = perfect_dsm(ref, like)
+    hp = p.data[0]
+    assert np.all(hp[:3, :3] == -9999.0)
+    valid = hp != -9999.0
+    assert valid.sum() > 0.9 * hp.size
+    assert set(np.unique(hp[valid])) <= {0.0, 10.0}
+    # The roof appears at most one coarse cell larger than it is (max rule), never smaller.
+    roof = (hp == 10.0).sum() * coarse**2
+    assert 7.0 * 10.0 <= roof <= (7.0 + 2 * coarse) * (10.0 + 2 * coarse)
+    c = compare_dsm(p, ref, align="none")
+    a = c["aligned"]
+    assert a["nmad"] < 1e-6 and a["median"] == 0.0
+    assert 0.5 < a["rmse"] < 5.0  # edge cells only: bilinear sampling across the walls
+    with pytest.raises(ZedmapError, match="share a CRS"):
+        perfect_dsm(ref, Raster(like.data, like.transform, "EPSG:4326", -9999.0))
+
+
 # --------------------------------------------------------------------------
 # GCP lists
 # --------------------------------------------------------------------------
@@ -426,12 +454,15 @@ def test_cli_evaluate_json(tmp_path, capsys, sim):
     assert res["quality"]["coverage"] == 1.0 and res["quality"]["window"] == 3
     assert res["reference"]["offset"]["dz"] == pytest.approx(0.25, abs=1e-4)
     assert res["reference"]["aligned"]["rmse"] == pytest.approx(0.0, abs=1e-4)
+    # Same grid, smooth surface: a flawless DSM matches the reference exactly.
+    assert res["reference"]["floor"]["status"] == "ok"
+    assert res["reference"]["floor"]["aligned"]["rmse"] == pytest.approx(0.0, abs=1e-4)
     assert res["markers"]["n_measured"] >= 3 and res["markers"]["separations"]["mean_err_xy"] < 0.005
     assert res["cloud"]["vertical_offset"] == pytest.approx(0.2, abs=0.002)
     # The human table.
     assert main(["evaluate", str(est_p), "--reference", str(ref_p)]) == 0
     text = capsys.readouterr().out
-    assert "coverage" in text and "NMAD" in text and "completeness" in text
+    assert "coverage" in text and "NMAD" in text and "completeness" in text and "flawless DSM" in text
 
 
 def test_cli_evaluate_errors(tmp_path, capsys):

@@ -74,7 +74,7 @@ def pose_accuracy(runner: Runner, truth: dict[str, Any]) -> dict[str, Any]:
 def run(args: argparse.Namespace, progress: Progress) -> int:
     from ..commands._pipeline_args import print_summary
     from ..config import parse_overrides
-    from ..metrics import compare_dsm, dsm_quality, evaluate_markers, parse_gcp_list, read_poses
+    from ..metrics import compare_dsm, dsm_quality, evaluate_markers, parse_gcp_list, perfect_dsm, read_poses
     from ..simulate import SimParams, simulate
 
     if args.frames < 3:
@@ -115,6 +115,8 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         result["dsm_quality"] = dsm_quality(est)
         result["dsm_vs_truth"] = compare_dsm(est, ref, align="xyz")
         result["dsm_shape_vs_truth"] = compare_dsm(est, ref, align="similarity")
+        # What a flawless DSM on the same grid and cells scores in the same comparison.
+        result["dsm_shape_floor"] = compare_dsm(perfect_dsm(ref, est), ref, align="similarity")
         if (run_dir / "cameras.geojson").exists():
             from .evaluate import FOOTPRINTS_AREA, footprints_area
 
@@ -160,6 +162,9 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         print(f"  DSM shape        RMSE {sh['aligned']['rmse']:.3f} m, NMAD {sh['aligned']['nmad']:.3f} m, "
               f"95 % within {sh['aligned']['abs_p95']:.3f} m (after removing the georeferencing: "
               f"{sh['search']['rotation_deg']:+.2f} deg, scale {sh['search']['scale']:.4f})")
+        fl = result["dsm_shape_floor"]["aligned"]
+        print(f"                   a flawless DSM on this grid scores RMSE {fl['rmse']:.3f} m, NMAD {fl['nmad']:.3f} m "
+              "(cells across height steps)")
     if "markers" in result:
         sep = result["markers"]["separations"]
         print(f"  marker distances horizontal {sep['mean_err_xy']:.3f} m ({sep['mean_rel_xy']:.2f} %), "

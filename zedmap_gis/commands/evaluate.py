@@ -211,6 +211,7 @@ def evaluate(args: argparse.Namespace, progress: Progress | None = None) -> dict
             write_cog(args.difference, diff[0])
             res["difference"] = str(Path(args.difference))
         out["reference"] = {"path": str(Path(args.reference)), **res}
+        out["reference"]["floor"] = _floor(dsm, ref, args, area)
         if args.area == "footprints":
             out["reference"]["area"] = FOOTPRINTS_AREA
     if args.markers:
@@ -233,6 +234,24 @@ def evaluate(args: argparse.Namespace, progress: Progress | None = None) -> dict
                         "crs_warning": None if (est_crs and ref_crs) else "a cloud has no CRS: compared as is",
                         **res}
     return out
+
+
+def _floor(dsm: Any, ref: Any, args: argparse.Namespace, area: Any) -> dict[str, Any]:
+    """The same comparison for a flawless DSM on the estimate's grid and cells
+    (:func:`~zedmap_gis.metrics.dsm.perfect_dsm`): the error left by cells that
+    straddle height steps, which no reconstruction on this grid avoids."""
+    from ..metrics import compare_dsm, perfect_dsm
+    from ..metrics.dsm import _same_crs
+
+    if not _same_crs(dsm.crs, ref.crs):
+        return {"status": "reference in another CRS: not computed"}
+    try:
+        res = compare_dsm(perfect_dsm(ref, dsm), ref, align=args.align, resampling=args.resampling, area=area,
+                          max_shift=args.max_shift)
+    except ZedmapError as exc:
+        return {"status": f"not computed: {exc}"}
+    return {"status": "ok", "definition": "the reference rasterised with the max rule on the estimate's grid "
+            "and valid cells, compared in the same way", "aligned": res["aligned"], "raw": res["raw"]}
 
 
 # --------------------------------------------------------------------------
@@ -269,6 +288,10 @@ def format_table(res: dict[str, Any]) -> str:
             lines.append(f"  {'RMSE ' + title:<28} {_f(s['rmse'], 3, ' m'):>14}  "
                          f"NMAD {_f(s['nmad'])} m, median {_f(s['median'])} m, "
                          f"|d| 95 % {_f(s['abs_p95'])} m, n {s['n']}")
+        fl = r.get("floor", {})
+        if fl.get("status") == "ok":
+            lines.append(f"  {'a flawless DSM on this grid':<28} {_f(fl['aligned']['rmse'], 3, ' m'):>14}  "
+                         f"NMAD {_f(fl['aligned']['nmad'])} m (cells across height steps)")
         lines.append(f"  {'completeness':<28} {_f(100 * r['completeness'], 2, ' %'):>14}  "
                      f"{r['n_both_in_area']} of {r['n_reference_in_area']} reference cells in the area")
         if r.get("search", {}).get("at_limit"):

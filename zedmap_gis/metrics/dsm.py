@@ -607,6 +607,43 @@ def aggregate_max(reference: Raster, cell: float) -> Raster:
                   -9999.0)
 
 
+def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True) -> Raster:
+    """The reference as a flawless reconstruction would give it on ``like``'s grid.
+
+    Every valid reference cell centre is a surface sample (x, y, height in
+    metres); each cell of ``like``'s north-up grid takes the highest sample
+    inside it, the DSM's own max-per-cell rule, and stays nodata without one
+    (and, with ``only_valid``, where ``like`` has no value, so that both cover
+    the same cells). Compared with the reference by :func:`compare_dsm`, it
+    gives the floor of that comparison: the error a perfect DSM on this grid
+    still shows, from cells that straddle a height step and are sampled on a
+    grid offset from the reference's. Same CRS as ``like`` (the reference must
+    share it).
+    """
+    if not _same_crs(reference.crs, like.crs):
+        raise ZedmapError("perfect_dsm: the reference and the grid must share a CRS")
+    z, valid = heights_of(reference)
+    rr, cc = np.nonzero(valid)
+    t = reference.transform
+    x = t.c + (cc + 0.5) * t.a + (rr + 0.5) * t.b
+    y = t.f + (cc + 0.5) * t.d + (rr + 0.5) * t.e
+    lt = like.transform
+    if lt.b != 0 or lt.d != 0:
+        raise ZedmapError("perfect_dsm: the grid must be north-up")
+    rows, cols = like.data.shape[-2:]
+    ci = np.floor((x - lt.c) / lt.a).astype(np.int64)
+    ri = np.floor((y - lt.f) / lt.e).astype(np.int64)
+    inside = (ci >= 0) & (ci < cols) & (ri >= 0) & (ri < rows)
+    out = np.full(rows * cols, -np.inf)
+    np.maximum.at(out, ri[inside] * cols + ci[inside], z[rr[inside], cc[inside]])
+    out = out.reshape(rows, cols)
+    out[~np.isfinite(out)] = np.nan
+    if only_valid:
+        out[~heights_of(like)[1]] = np.nan
+    nodata = -9999.0
+    return Raster(np.where(np.isfinite(out), out, nodata)[None].astype(np.float32), lt, like.crs, nodata)
+
+
 def compare_dsm(
     estimate: Raster,
     reference: Raster,
