@@ -49,6 +49,7 @@ import dataclasses
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -82,6 +83,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--backend", default="scipy", help="our BA backend in the real-data part")
     p.add_argument("--colmap-matching", choices=["exhaustive", "sequential"], default="exhaustive")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON results file")
+    p.add_argument("--keep", action="store_true",
+                   help="keep each data set's work folder (resized copies, COLMAP database and model, our run)")
     return p.parse_args(argv)
 
 
@@ -335,53 +338,59 @@ def bench_real(args: argparse.Namespace) -> list[dict[str, Any]]:
             rows.append({"dataset": name, "status": "missing"})
             continue
         work = Path(tempfile.mkdtemp(prefix=f"bench_ba_{name}_"))
-        if args.width > 0:
-            images = work / "images"
-            copies = resized_copies(src, images, args.width)
-            print(f"\n{name}: {len(copies)} frames resized to {args.width} px in {images}", flush=True)
-            downsample = 1.0 if args.downsample is None else args.downsample
-        else:
-            images = src
-            copies = sorted(p for p in src.iterdir() if p.suffix.lower() in (".jpg", ".jpeg"))
-            print(f"\n{name}: {len(copies)} original frames in {src}", flush=True)
-            downsample = args.downsample
-        row: dict[str, Any] = {"dataset": name, "frames": len(copies), "width_px": args.width or "original",
-                               "our_matcher_downsample": downsample, "our_backend": args.backend,
-                               "ours_stop_after": args.ours, "colmap_matching": args.colmap_matching}
-        t = time.perf_counter()
         try:
-            col = run_colmap(images, work, args.colmap_matching)
-        except Exception as exc:  # a failed mapping is a result
-            col = {"centres": {}, "total_s": time.perf_counter() - t, "message": f"{type(exc).__name__}: {exc}"}
-        row["load_average_before"] = os.getloadavg()[0]
-        print(f"  pycolmap: {col['total_s']:.1f} s, registered {len(col['centres'])}/{len(copies)} "
-              f"({', '.join(f'{k} {v:.1f} s' for k, v in col.get('times_s', {}).items())})", flush=True)
-        ours = run_ours(images, work, downsample, args.backend, args.ours)
-        print(f"  ours:     {ours['total_s']:.1f} s, adjusted {len(ours['centres'])}/{ours['frames']} frames, "
-              f"{ours['fallback_windows']} fallback windows of {ours['windows']}", flush=True)
-        cmp_ = compare_centres(ours["centres"], col["centres"], ours["gnss"])
-        cmp_all = compare_centres(ours["placed"], col["centres"], ours["gnss"])
-        n = len(copies)
-        row.update({
-            "colmap": {k: v for k, v in col.items() if k != "centres"},
-            "colmap_registered": len(col["centres"]),
-            "colmap_unregistered": sorted(p.name for p in copies if p.name not in col["centres"]),
-            "ours": {k: v for k, v in ours.items() if k not in ("centres", "gnss", "placed")},
-            "ours_adjusted": len(ours["centres"]),
-            "ours_placed_incl_localized": len(ours["placed"]),
-            "colmap_s_per_frame": col["total_s"] / n,
-            "ours_s_per_frame": ours["total_s"] / n,
-            "time_ratio_colmap_over_ours": col["total_s"] / ours["total_s"],
-            "time_ratio_colmap_mapping_over_ours": col.get("times_s", {}).get("incremental_mapping", float("nan"))
-            / ours["total_s"],
-            "colmap_cpu_s_per_frame": col.get("cpu_s", float("nan")) / n,
-            "ours_cpu_s_per_frame": ours["cpu_s"] / n,
-            "cpu_ratio_colmap_over_ours": col.get("cpu_s", float("nan")) / ours["cpu_s"],
-            "load_average_1min": os.getloadavg()[0],
-            "centres": cmp_,
-            "centres_incl_localized": cmp_all,
-        })
-        rows.append(row)
+            if args.width > 0:
+                images = work / "images"
+                copies = resized_copies(src, images, args.width)
+                print(f"\n{name}: {len(copies)} frames resized to {args.width} px in {images}", flush=True)
+                downsample = 1.0 if args.downsample is None else args.downsample
+            else:
+                images = src
+                copies = sorted(p for p in src.iterdir() if p.suffix.lower() in (".jpg", ".jpeg"))
+                print(f"\n{name}: {len(copies)} original frames in {src}", flush=True)
+                downsample = args.downsample
+            row: dict[str, Any] = {"dataset": name, "frames": len(copies), "width_px": args.width or "original",
+                                   "our_matcher_downsample": downsample, "our_backend": args.backend,
+                                   "ours_stop_after": args.ours, "colmap_matching": args.colmap_matching}
+            t = time.perf_counter()
+            try:
+                col = run_colmap(images, work, args.colmap_matching)
+            except Exception as exc:  # a failed mapping is a result
+                col = {"centres": {}, "total_s": time.perf_counter() - t, "message": f"{type(exc).__name__}: {exc}"}
+            row["load_average_before"] = os.getloadavg()[0]
+            print(f"  pycolmap: {col['total_s']:.1f} s, registered {len(col['centres'])}/{len(copies)} "
+                  f"({', '.join(f'{k} {v:.1f} s' for k, v in col.get('times_s', {}).items())})", flush=True)
+            ours = run_ours(images, work, downsample, args.backend, args.ours)
+            print(f"  ours:     {ours['total_s']:.1f} s, adjusted {len(ours['centres'])}/{ours['frames']} frames, "
+                  f"{ours['fallback_windows']} fallback windows of {ours['windows']}", flush=True)
+            cmp_ = compare_centres(ours["centres"], col["centres"], ours["gnss"])
+            cmp_all = compare_centres(ours["placed"], col["centres"], ours["gnss"])
+            n = len(copies)
+            row.update({
+                "colmap": {k: v for k, v in col.items() if k != "centres"},
+                "colmap_registered": len(col["centres"]),
+                "colmap_unregistered": sorted(p.name for p in copies if p.name not in col["centres"]),
+                "ours": {k: v for k, v in ours.items() if k not in ("centres", "gnss", "placed")},
+                "ours_adjusted": len(ours["centres"]),
+                "ours_placed_incl_localized": len(ours["placed"]),
+                "colmap_s_per_frame": col["total_s"] / n,
+                "ours_s_per_frame": ours["total_s"] / n,
+                "time_ratio_colmap_over_ours": col["total_s"] / ours["total_s"],
+                "time_ratio_colmap_mapping_over_ours": col.get("times_s", {}).get("incremental_mapping", float("nan"))
+                / ours["total_s"],
+                "colmap_cpu_s_per_frame": col.get("cpu_s", float("nan")) / n,
+                "ours_cpu_s_per_frame": ours["cpu_s"] / n,
+                "cpu_ratio_colmap_over_ours": col.get("cpu_s", float("nan")) / ours["cpu_s"],
+                "load_average_1min": os.getloadavg()[0],
+                "centres": cmp_,
+                "centres_incl_localized": cmp_all,
+            })
+            rows.append(row)
+        finally:
+            if args.keep:
+                print(f"  kept {work}", flush=True)
+            else:
+                shutil.rmtree(work, ignore_errors=True)
     frames = f"resized to {args.width} px" if args.width > 0 else "original frames, each tool at its defaults"
     ours_what = "up to BA" if args.ours == "ba" else "end to end"
     print(f"\nOurs ({ours_what}) vs pycolmap (extraction, matching, incremental mapping; {frames})")
