@@ -23,7 +23,7 @@ def test_defaults_are_resolved(registry) -> None:
     assert d["clustering"]["min_overlap"] == 0.10
     assert d["matcher"]["name"] == "sift" and d["matcher"]["max_features"] == 4000
     assert d["matcher"]["downsample"] == 0.5
-    assert d["bundle_adjuster"]["name"] == "scipy" and d["bundle_adjuster"]["anchor_frames"] == 2
+    assert d["bundle_adjuster"]["name"] == "scipy" and d["bundle_adjuster"]["anchor_frames"] == 4
     assert d["depth_model"]["width"] == 1024
     assert d["input"]["crs"] == "auto"
 

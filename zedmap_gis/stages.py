@@ -82,10 +82,14 @@ class BundleParams:
     ``huber_px`` the Huber threshold on reprojection residuals (pixels at the
     matching resolution); ``gnss_sigma_xy`` / ``gnss_sigma_z`` the camera-centre
     prior sigmas (metres); ``anchor_frames`` how many already adjusted frames
-    stay fixed (the newest, then the nearest: after a turn, side neighbours
-    on the previous strip; 1, the paper's, lowered camera-centre errors on
-    simulated 4-strip flights but lost two windows over Brighton's canopy
-    when matching at 600 px, so the default is 2); ``max_iterations`` the solver's limit;
+    stay fixed (the newest, then the nearest: side neighbours on the previous
+    strip). The carried tie-points are then re-adjusted, and 4 anchors keep
+    80-frame 8-strip simulated flights from drifting (last cluster 1.9 / 2.4 cm
+    against 4.7 / 4.1 cm with 2). ``held_anchor_frames`` caps that number while the focal
+    length is refined (EXIF-guessed intrinsics), where the carried tie-points
+    stay fixed: there 2 (one, the paper's, lost two windows over Brighton's
+    canopy when matching at 600 px; 4 raised Toledo's reprojection error and
+    time); ``max_iterations`` the solver's limit;
     ``refine_intrinsics`` one of ``"auto"`` (refine focal and radial distortion
     when the intrinsics were guessed from EXIF), ``"none"``, ``"radial"`` or
     ``"focal+radial"``; ``anchored_prior_factor`` multiplies the GNSS sigmas in
@@ -103,7 +107,8 @@ class BundleParams:
     huber_px: float = 1.5
     gnss_sigma_xy: float = 2.0
     gnss_sigma_z: float = 3.0
-    anchor_frames: int = 2
+    anchor_frames: int = 4
+    held_anchor_frames: int = 2
     max_iterations: int = 100
     refine_intrinsics: str = "auto"
     max_reprojection_px: float = 2.0
@@ -117,6 +122,8 @@ class BundleParams:
     def __post_init__(self) -> None:
         if not 0 <= self.anchor_frames <= 5:
             raise ValueError(f"anchor_frames must be 0 to 5, not {self.anchor_frames}")
+        if not 0 <= self.held_anchor_frames <= 5:
+            raise ValueError(f"held_anchor_frames must be 0 to 5, not {self.held_anchor_frames}")
         if self.refine_intrinsics not in ("auto", "none", "radial", "focal+radial"):
             raise ValueError("refine_intrinsics must be auto, none, radial or focal+radial")
         if min(self.huber_px, self.gnss_sigma_xy, self.gnss_sigma_z, self.gimbal_sigma_deg,

@@ -169,7 +169,13 @@ class WindowSolver:
             self._camera = camera
         camera = self._camera
         window = list(cluster.window)
-        anchors = self._choose_anchors(window, frames, previous)
+        # While the focal length is refined the carried tie-points are held fixed (see
+        # below), and fewer anchors serve better: more fixed structure from older
+        # windows raised Toledo's reprojection RMSE (0.45 -> 0.56 px) and its time.
+        holding = "f" in self._refine_names(camera, anchored=True)
+        n_anchors = min(self.params.anchor_frames, self.params.held_anchor_frames) if holding \
+            else self.params.anchor_frames
+        anchors = self._choose_anchors(window, frames, previous, n_anchors)
         all_ids = sorted(set(window) | set(anchors))
         fr = [frames[i] for i in all_ids]
 
@@ -531,9 +537,9 @@ class WindowSolver:
         return out
 
     def _choose_anchors(
-        self, window: list[int], frames: dict[int, Frame], previous: WindowResult | None
+        self, window: list[int], frames: dict[int, Frame], previous: WindowResult | None, m: int
     ) -> list[int]:
-        """Pose anchors: the ``anchor_frames`` adjusted frames nearest to the window.
+        """Pose anchors: the ``m`` adjusted frames nearest to the window.
 
         Candidates are the recently adjusted frames whose tie-points are kept;
         nearest means the horizontal distance from the candidate's centre to
@@ -543,7 +549,6 @@ class WindowSolver:
         the side-neighbours on the previous strip, which keeps the heading from
         drifting at strip changes.
         """
-        m = self.params.anchor_frames
         cands = [f for f in self._posed if f not in window and f in self._kp_pid]
         if m <= 0 or not cands or previous is None:
             return []
