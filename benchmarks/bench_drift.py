@@ -26,6 +26,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def run_one(root: Path, seed: int, frames: int, strips: int, width: int,
             overrides: dict[str, Any]) -> dict[str, Any]:
+    from zedmap_gis.commands.demo import adjusted_centres
     from zedmap_gis.config import load_config
     from zedmap_gis.geometry import similarity_transform
     from zedmap_gis.plugins import load_registry
@@ -44,21 +45,10 @@ def run_one(root: Path, seed: int, frames: int, strips: int, width: int,
     runner = Runner(cfg, reg, root / "out", stop_after="ba")
     summary = runner.run(sorted(sim.images))
     seconds = time.perf_counter() - t
-    georef, _ = runner._solver.final_georef()
-    est, tru, win = [], [], []
-    for w in summary.windows:
-        if w.fallback:
-            continue
-        for f, pose in {**w.poses, **w.localized}.items():
-            if f in w.fixed:
-                continue
-            est.append(runner.local_frame.to_crs(georef.apply_pose(pose).C[None])[0])
-            tru.append(sim.poses[runner.frames[f].name].C)
-            win.append(w.cluster)
-    est_a, tru_a, win_a = np.array(est), np.array(tru), np.array(win)
-    s, R, tr = similarity_transform(est_a, tru_a)
-    err = np.linalg.norm(s * est_a @ R.T + tr - tru_a, axis=1)
-    per = [float(np.sqrt(np.mean(err[win_a == c] ** 2))) for c in sorted(set(win))]
+    est, tru, win = adjusted_centres(runner, {name: pose.C for name, pose in sim.poses.items()})
+    s, R, tr = similarity_transform(est, tru)
+    err = np.linalg.norm(s * est @ R.T + tr - tru, axis=1)
+    per = [float(np.sqrt(np.mean(err[win == c] ** 2))) for c in np.unique(win)]
     return {
         "seed": seed, "frames": frames, "strips": strips, "width": width, "seconds": seconds,
         "windows": len(summary.windows), "fallback_windows": sum(w.fallback for w in summary.windows),

@@ -169,9 +169,10 @@ class WindowSolver:
             self._camera = camera
         camera = self._camera
         window = list(cluster.window)
-        # While the focal length is refined the carried tie-points are held fixed (see
-        # below), and fewer anchors serve better: more fixed structure from older
-        # windows raised Toledo's reprojection RMSE (0.45 -> 0.56 px) and its time.
+        # While the focal length is refined (anchored windows, guessed intrinsics) the
+        # carried tie-points are held fixed (see below), and fewer anchors serve better:
+        # more fixed structure from older windows raised Toledo's reprojection RMSE
+        # (0.45 -> 0.56 px) and its time.
         holding = "f" in self._refine_names(camera, anchored=True)
         n_anchors = min(self.params.anchor_frames, self.params.held_anchor_frames) if holding \
             else self.params.anchor_frames
@@ -311,7 +312,7 @@ class WindowSolver:
         # focal length is refined: over flat ground, focal length and the new frames'
         # heights trade off once the points may move, and LM creeps along that
         # direction without converging (two of Brighton's windows at 1200 px).
-        hold_pts = fixed_pts & ((len(fixed) < 2) | ("f" in refine))
+        hold_pts = fixed_pts & ((len(fixed) < 2) | holding)
         problem = BAProblem(
             camera=cam_m,
             poses={f: poses[f] for f in track_frames if f in poses},

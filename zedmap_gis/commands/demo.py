@@ -42,10 +42,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p.set_defaults(func=run)
 
 
-def pose_accuracy(runner: Runner, truth: dict[str, Any]) -> dict[str, Any]:
-    """Camera-centre errors against the simulator's poses: after a similarity and a shift."""
+def adjusted_centres(runner: Runner, truth: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera centres each window placed (bundle-adjusted or PnP-localized; anchors and
+    fallback windows left out), georeferenced into the CRS (metres), next to the true
+    centres ``truth[name]`` and the window's cluster id: arrays (N, 3), (N, 3), (N,)."""
     georef, _ = runner._solver.final_georef() if runner._solver is not None else (None, {})
-    est, tru = [], []
+    est, tru, cluster = [], [], []
     for w in runner.windows:
         if w.fallback:
             continue
@@ -55,9 +57,15 @@ def pose_accuracy(runner: Runner, truth: dict[str, Any]) -> dict[str, Any]:
             p = georef.apply_pose(pose) if georef is not None else pose
             est.append(runner.local_frame.to_crs(p.C[None])[0])
             tru.append(np.asarray(truth[runner.frames[f].name]))
+            cluster.append(w.cluster)
+    return np.array(est).reshape(-1, 3), np.array(tru).reshape(-1, 3), np.array(cluster, dtype=int)
+
+
+def pose_accuracy(runner: Runner, truth: dict[str, Any]) -> dict[str, Any]:
+    """Camera-centre errors against the simulator's poses: after a similarity and a shift."""
+    est, tru, _ = adjusted_centres(runner, truth)
     if len(est) < 3:
         return {"frames": len(est)}
-    est, tru = np.array(est), np.array(tru)
     s, R, t = similarity_transform(est, tru)
     rel = np.linalg.norm(s * est @ R.T + t - tru, axis=1)
     d = est - tru

@@ -241,10 +241,7 @@ def _floor(dsm: Any, ref: Any, args: argparse.Namespace, area: Any) -> dict[str,
     (:func:`~zedmap_gis.metrics.dsm.perfect_dsm`): the error left by cells that
     straddle height steps, which no reconstruction on this grid avoids."""
     from ..metrics import compare_dsm, perfect_dsm
-    from ..metrics.dsm import _same_crs
 
-    if not _same_crs(dsm.crs, ref.crs):
-        return {"status": "reference in another CRS: not computed"}
     try:
         res = compare_dsm(perfect_dsm(ref, dsm), ref, align=args.align, resampling=args.resampling, area=area,
                           max_shift=args.max_shift)

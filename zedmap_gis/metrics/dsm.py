@@ -620,24 +620,20 @@ def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True) -> Ras
     grid offset from the reference's. Same CRS as ``like`` (the reference must
     share it).
     """
+    from ..products.dsm import rasterize_max
+    from ..products.grid import Grid
+
     if not _same_crs(reference.crs, like.crs):
         raise ZedmapError("perfect_dsm: the reference and the grid must share a CRS")
-    z, valid = heights_of(reference)
-    rr, cc = np.nonzero(valid)
-    t = reference.transform
-    x = t.c + (cc + 0.5) * t.a + (rr + 0.5) * t.b
-    y = t.f + (cc + 0.5) * t.d + (rr + 0.5) * t.e
     lt = like.transform
-    if lt.b != 0 or lt.d != 0:
-        raise ZedmapError("perfect_dsm: the grid must be north-up")
+    if lt.b != 0 or lt.d != 0 or lt.e != -lt.a:
+        raise ZedmapError("perfect_dsm: the grid must be north-up with square cells")
+    ref = _Grid.of(reference)
+    rr, cc = np.nonzero(ref.valid)
+    x, y = ref.centres(rr, cc)
     rows, cols = like.data.shape[-2:]
-    ci = np.floor((x - lt.c) / lt.a).astype(np.int64)
-    ri = np.floor((y - lt.f) / lt.e).astype(np.int64)
-    inside = (ci >= 0) & (ci < cols) & (ri >= 0) & (ri < rows)
-    out = np.full(rows * cols, -np.inf)
-    np.maximum.at(out, ri[inside] * cols + ci[inside], z[rr[inside], cc[inside]])
-    out = out.reshape(rows, cols)
-    out[~np.isfinite(out)] = np.nan
+    grid = Grid(x0=lt.c, y1=lt.f, cell=lt.a, rows=rows, cols=cols)
+    out, _ = rasterize_max(np.column_stack([x, y, ref.z[rr, cc]]), grid)
     if only_valid:
         out[~heights_of(like)[1]] = np.nan
     nodata = -9999.0

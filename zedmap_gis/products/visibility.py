@@ -118,7 +118,7 @@ def visibility_filter(
     else:
         results = [run(idx) for idx in tiles]
     for xyz, rgb, nrm, key, counts, n_seen in results:
-        parts.append((xyz, rgb, nrm))
+        parts.append([xyz, rgb, nrm])
         keys.append(key)
         n_views = max(n_views, n_seen)
         for k in totals:
@@ -136,24 +136,21 @@ def visibility_filter(
         sel[np.unique(key, return_index=True)[1]] = True
         del key
 
-    def gather(tile_parts: list[list[Any]], j: int, empty: np.ndarray | None) -> np.ndarray | None:
-        if not tile_parts:
+    def gather(j: int, empty: np.ndarray | None) -> np.ndarray | None:
+        if not parts:
             return empty
-        if any(p[j] is None for p in tile_parts):
+        if any(p[j] is None for p in parts):
             return None
         chunks = []
-        for i, p in enumerate(tile_parts):
-            a = p[j]
-            chunks.append(a if sel is None else a[sel[bounds[i]:bounds[i + 1]]])
+        for i, p in enumerate(parts):
+            chunks.append(p[j] if sel is None else p[j][sel[bounds[i]:bounds[i + 1]]])
             p[j] = None
         return np.concatenate(chunks)
 
-    lists = [list(p) for p in parts]
+    xyz = gather(0, np.zeros((0, 3)))
+    rgb = gather(1, None)
+    nrm = gather(2, None)
     parts.clear()
-    xyz = gather(lists, 0, np.zeros((0, 3)))
-    rgb = gather(lists, 1, None)
-    nrm = gather(lists, 2, None)
-    del lists
     out = PointCloud(points=xyz, colors=rgb, normals=nrm, info=cloud.info)
     stats = {
         "views": n_views,
