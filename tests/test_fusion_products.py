@@ -391,7 +391,7 @@ def test_sim_dsm_count_and_no_invented_values(sim: SimRun) -> None:
     z_dsm, g, nodata, _ = read_band(sim.out / "dsm.tif")
     cnt, g2, _, _ = read_band(sim.out / "dsm_count.tif")
     assert g == g2 and cnt.dtype == np.uint16
-    pts = sim.local_frame.to_crs(sim.products.cloud.points)
+    pts = sim.local_frame.to_crs(sim.products.cloud.load().points)
     grid = Grid(x0=g.c, y1=g.f, cell=g.a, rows=z_dsm.shape[0], cols=z_dsm.shape[1])
     z_cloud, count = rasterize_max(pts, grid)
     valid = z_dsm != nodata
@@ -585,7 +585,7 @@ def test_laz_reads_back_with_crs(sim: SimRun) -> None:
     assert las.header.parse_crs().to_epsg() == 32633
     assert np.allclose(las.header.scales, 0.001)
     pts = np.column_stack([las.x, las.y, las.z])
-    assert len(pts) == len(sim.products.cloud.points) > 10000
+    assert len(pts) == len(sim.products.cloud.load().points) > 10000
     off = np.asarray(las.header.offsets)
     assert np.all(off <= pts.min(axis=0)) and np.all(pts.min(axis=0) - off < 1.0)
     assert np.allclose(off, np.round(off))
@@ -669,7 +669,7 @@ def test_memory_bounded_fusion() -> None:
         for v in views:
             fuser.integrate(v)
             sizes.append(fuser.active_blocks)
-        return fuser, fuser.finalize(), sizes
+        return fuser, fuser.finalize().load(), sizes
 
     _, cloud_free, sizes_free = fuse(release_distance=-1.0, release_after=0)
     _, cloud_bound, sizes_bound = fuse(release_distance=60.0, release_after=0, release_batch=32)
@@ -680,6 +680,55 @@ def test_memory_bounded_fusion() -> None:
     assert len(cloud_bound) >= 0.97 * len(cloud_free)
     assert_same_surfaces(cloud_free, cloud_bound)
     assert len(cloud_bound) <= 1.03 * len(cloud_free)
+
+
+def test_long_flight_cloud_streams_through_disk(tmp_path: Path) -> None:
+    """Released points go to disk (``work/fusion``) and the products read the cloud one chunk at
+    a time: the same DSM and the same points as the cloud processed in one piece in memory, every
+    depth sample once (also where chunks overlap), and a LAZ holding all of it."""
+    views = box_views(24, 12.0, 192, Similarity(), y0=-140.0)
+    lf = LocalFrame(crs="EPSG:32633", origin=np.array([533000.0, 5213000.0, 350.0]))
+    registry = load_registry()
+    impl = registry.get("fuser", "tsdf").impl
+    out = tmp_path / "run"
+    work = out / "work"
+    work.mkdir(parents=True)
+    fuser = registry.create("fuser", "tsdf", impl.params_type(release_distance=60.0, release_after=0,
+                                                              release_batch=32), StageContext(out_dir=out))
+    records = []
+    for dm in views:
+        fuser.integrate(dm)
+        path = work / f"depth_{dm.cluster:04d}.npz"
+        save_depth(path, dm)
+        records.append({"cluster": dm.cluster, "frame": dm.frame, "path": str(path)})
+    cloud = fuser.finalize()
+    spilled = sorted((work / "fusion").glob("chunk_*.npz"))
+    assert cloud.info["releases"] >= 2 and len(spilled) == cloud.chunk_count - 1 >= 2
+    assert sum(len(np.load(p)["points"]) for p in spilled) == cloud.info["released_points"]
+    config = SimpleNamespace(products=SimpleNamespace(dsm_cell=0.0))
+
+    def products_of(c: Any, spill: Path | None) -> Any:
+        return build_products(cloud=c, georef=None, georef_stats={"status": "test"}, depth_records=records,
+                              frames={}, windows=[], clusters=[], local_frame=lf, config=config, spill_dir=spill)
+
+    whole = products_of(cloud.load(), None)
+    chunked = products_of(cloud, work)
+    assert not (work / "filtered").exists()
+    assert chunked.cloud.chunk_count == cloud.chunk_count and len(list((work / "cloud").glob("chunk_*.npz"))) >= 2
+    assert chunked.report["fusion"]["visibility_filter"]["chunks"] == cloud.chunk_count
+    assert np.array_equal(whole.dsm.data, chunked.dsm.data) and np.array_equal(whole.dsm_count.data,
+                                                                               chunked.dsm_count.data)
+    a = whole.cloud.load().points
+    b = chunked.cloud.load().points
+    assert len(a) == len(b) == len(np.unique(b, axis=0)) > 10_000
+    np.testing.assert_array_equal(a[np.lexsort(a.T)], b[np.lexsort(b.T)])
+    laz = registry.create("writer", "laz", registry.get("writer", "laz").impl.params_type(), None)
+    (path,) = laz.write(chunked, out)
+    las = laspy.read(str(path))
+    raw = np.column_stack([las.X, las.Y, las.Z]).astype(np.int64)  # millimetres above the offsets
+    want = np.round((b + lf.origin - np.asarray(las.header.offsets)) / 0.001).astype(np.int64)
+    assert len(raw) == len(want)
+    np.testing.assert_array_equal(raw[np.lexsort(raw.T)], want[np.lexsort(want.T)])
 
 
 def test_stale_blocks_released_on_a_two_strip_flight() -> None:
@@ -702,7 +751,7 @@ def test_stale_blocks_released_on_a_two_strip_flight() -> None:
         for v in views:
             fuser.integrate(v)
             sizes.append(fuser.active_blocks)
-        return fuser.finalize(), sizes
+        return fuser.finalize().load(), sizes
 
     cloud_free, sizes_free = fuse(release_after=0)
     cloud_bound, sizes_bound = fuse(release_after=3, release_batch=16, block_count=1)
@@ -741,7 +790,7 @@ def test_visibility_filter_in_tiles_equals_one_pass(refine: str) -> None:
     fuser = registry.create("fuser", "tsdf", registry.get("fuser", "tsdf").impl.params_type(), None)
     for dm in depth_maps:
         fuser.integrate(dm)
-    cloud = fuser.finalize()
+    cloud = fuser.finalize().load()
     views = [local_view(dm, Similarity()) for dm in depth_maps]
     tol = 0.35 * cloud.info["sdf_trunc"]
     one, st1 = visibility_filter(cloud, views, tol, 2 * tol, refine=refine)
@@ -760,7 +809,7 @@ def test_distorted_depth_integrates_at_true_positions() -> None:
     registry = load_registry()
     fuser = registry.create("fuser", "tsdf", registry.get("fuser", "tsdf").impl.params_type(), None)
     fuser.integrate(views[0])
-    cloud = fuser.finalize()
+    cloud = fuser.finalize().load()
     pts = cloud.points
     assert len(pts) > 1000 and cloud.colors is not None and cloud.colors.dtype == np.uint8
     ground = pts[pts[:, 2] < 1.0]

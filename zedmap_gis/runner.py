@@ -568,7 +568,7 @@ class Runner:
                      message=f"live preview failed ({type(exc).__name__}: {exc})")
             return
         self.timer.add("previews", time.monotonic() - t)
-        self.log("preview_written", maps=self._maps_done, points=len(cloud.points),
+        self.log("preview_written", maps=self._maps_done, points=len(cloud),
                  paths=[str(p) for p in paths])
 
     # ------------------------------------------------------------------
@@ -670,7 +670,9 @@ class Runner:
             local_frame=self.local_frame,
             config=self.config,
             log=self.log,
+            spill_dir=self.work_dir,
         )
+        _remove_tree(self.work_dir / "fusion")  # the fuser's chunks, now in the products' own
         self.timer.add("products", time.monotonic() - t)
         products.report["timings"] = self.timer.as_dict()
         t = time.monotonic()
@@ -690,4 +692,12 @@ class Runner:
                 for p in paths:
                     written[f"{name}:{Path(p).name}"] = str(p)
         self.timer.add("writing", time.monotonic() - t)
+        _remove_tree(self.work_dir / "cloud")  # the cloud's chunks: written to the LAZ by now
         return written
+
+
+def _remove_tree(path: Path) -> None:
+    """Delete a work folder of chunk files (a missing one is fine)."""
+    import shutil
+
+    shutil.rmtree(path, ignore_errors=True)

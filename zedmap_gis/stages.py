@@ -24,6 +24,7 @@ import numpy as np
 from .model import (
     Anchors,
     CameraModel,
+    CloudChunks,
     DepthMap,
     DepthRequest,
     Features,
@@ -358,14 +359,17 @@ class Fuser(Protocol):
 
     ``integrate`` is called once per depth map, in cluster order, from one
     thread at a time. ``snapshot`` returns the current cloud (for live
-    previews) and ``finalize`` the final one.
+    previews) and ``finalize`` the final one, model frame: a
+    :class:`~zedmap_gis.model.PointCloud`, or for clouds too large for
+    memory a :class:`~zedmap_gis.model.CloudChunks` (the products stage reads
+    it one chunk at a time).
     """
 
     def integrate(self, depth: DepthMap) -> None: ...
 
-    def snapshot(self) -> PointCloud: ...
+    def snapshot(self) -> PointCloud | CloudChunks: ...
 
-    def finalize(self) -> PointCloud: ...
+    def finalize(self) -> PointCloud | CloudChunks: ...
 
 
 @runtime_checkable

@@ -19,10 +19,13 @@ Memory
 Open3D's hash map grows with the mapped area. For long flights, blocks that
 none of the last ``release_after`` depth maps touched (the drone has moved
 on), and blocks whose centre lies more than ``release_distance`` metres
-(horizontally) from the newest camera, are extracted into a point buffer
-and erased from the hash map, so the live grid stays bounded by a few
-footprints whatever the flight's length or number of strips; the cloud returned by
-:meth:`TSDFFuser.finalize` holds the released points and the live ones. A
+(horizontally) from the newest camera, are extracted and erased from the
+hash map, so the live grid stays bounded by a few footprints whatever the
+flight's length or number of strips. The extracted points go to a
+:class:`~zedmap_gis.model.CloudChunks` store, on disk under the run's
+``work/fusion`` (in memory for a fuser made without a run context), so they
+do not accumulate in memory either; :meth:`TSDFFuser.finalize` returns that
+store with the live grid's points as its last chunk. A
 surface re-observed after its blocks were released (e.g. by a later strip)
 is fused again from the new views only, beside the released points.
 
@@ -36,12 +39,13 @@ import threading
 import time
 import weakref
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from zedmap_gis.model import CameraModel, DepthMap, PointCloud
+from zedmap_gis.model import CameraModel, CloudChunks, DepthMap, PointCloud
 from zedmap_gis.stages import FuserParams
 
 
@@ -179,7 +183,7 @@ class TSDFFuser:
 
     :meth:`integrate` fuses one depth map (model frame); :meth:`snapshot`
     and :meth:`finalize` return the fused surface as a model-frame
-    :class:`PointCloud` (float64 metres, RGB uint8, unit normals) whose
+    :class:`~zedmap_gis.model.CloudChunks` (float64 metres, RGB uint8, unit normals) whose
     ``info`` holds the fusion statistics. Thread-safe (one lock).
     """
 
@@ -200,8 +204,10 @@ class TSDFFuser:
         self.gsd_first: float | None = None
         self.release_distance: float | None = None  # metres; None = never
         self._grids: dict[tuple[Any, ...], _PinholeGrid] = {}
-        self._released: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self._final: weakref.ref[PointCloud] | None = None
+        out_dir = getattr(context, "out_dir", None)
+        self._spill_dir = Path(out_dir) / "work" / "fusion" if out_dir is not None else None
+        self._released = CloudChunks(self._spill_dir)
+        self._final: weakref.ref[CloudChunks] | None = None
         self._touched: dict[int, int] = {}  # packed block key -> index of the last map touching it
         self._released_points = 0
         self._released_blocks = 0
@@ -415,7 +421,7 @@ class TSDFFuser:
             pkeys = np.floor(pts / bs).astype(np.int64)
             sel = np.isin(self._pack(pkeys), packed[far])
             if sel.any():
-                self._released.append((pts[sel], cols[sel], nrm[sel]))
+                self._released.append(PointCloud(points=pts[sel], colors=cols[sel], normals=nrm[sel]))
                 self._released_points += int(sel.sum())
         o3c = self._o3c
         self._vbg.hashmap().erase(o3c.Tensor(keys[far].astype(np.int32)).to(self._device))
@@ -460,16 +466,11 @@ class TSDFFuser:
             nrm = np.zeros((len(pts), 3), np.float32)
         return pts, cols, nrm
 
-    def _cloud(self) -> PointCloud:
+    def _cloud(self) -> CloudChunks:
+        """The released chunks plus the live grid's points (a last, in-memory chunk)."""
         pts, cols, nrm = self._extract()
-        parts = [*self._released, (pts, cols, nrm)]
-        cloud = PointCloud(
-            points=np.concatenate([p for p, _, _ in parts]) if parts else np.zeros((0, 3)),
-            colors=np.concatenate([c for _, c, _ in parts]) if parts else None,
-            normals=np.concatenate([n for _, _, n in parts]) if parts else None,
-        )
-        cloud.info = self.stats(points=len(cloud.points), live_points=len(pts))
-        return cloud
+        info = self.stats(points=self._released_points + len(pts), live_points=len(pts))
+        return self._released.with_chunk(PointCloud(points=pts, colors=cols, normals=nrm), info)
 
     def stats(self, **extra: Any) -> dict[str, Any]:
         """Fusion statistics (JSON-ready; lengths in model-frame metres)."""
@@ -504,18 +505,19 @@ class TSDFFuser:
             **extra,
         }
 
-    def snapshot(self) -> PointCloud:
+    def snapshot(self) -> CloudChunks:
         """The fused surface so far (model frame), for live previews; fusion continues."""
         with self._lock:
             return self._cloud()
 
-    def finalize(self) -> PointCloud:
+    def finalize(self) -> CloudChunks:
         """The final fused cloud (model frame, float64 metres, RGB, normals, ``info``).
 
-        The voxel grid and the released-point buffer are freed: the cloud is
-        all that is left, and the fuser keeps only a weak reference to it, so
-        that the caller decides when its memory goes. Asking again returns
-        the same cloud while the caller still holds it."""
+        A :class:`~zedmap_gis.model.CloudChunks`: the released chunks (on disk
+        under ``work/fusion`` in a run) and the live grid's points. The voxel
+        grid is freed; the fuser keeps only a weak reference to the store, so
+        that the caller decides when its memory goes. Asking again returns the
+        same store while the caller still holds it."""
         with self._lock:
             if self._final is not None:
                 cloud = self._final()
@@ -524,8 +526,9 @@ class TSDFFuser:
                 return cloud
             cloud = self._cloud()
             self._final = weakref.ref(cloud)
-            self._vbg, self._released, self._touched = None, [], {}
-            self._log("fusion_done", points=len(cloud.points), maps=self._maps,
+            self._vbg, self._touched = None, {}
+            self._released = CloudChunks(None)  # the files now belong to the returned store
+            self._log("fusion_done", points=len(cloud), maps=self._maps,
                       voxel_size=self.voxel_size, peak_active_blocks=self._peak_blocks,
-                      released_blocks=self._released_blocks)
+                      released_blocks=self._released_blocks, chunks=cloud.chunk_count)
             return cloud

@@ -11,8 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from zedmap_gis.hookspecs import hookimpl
-from zedmap_gis.io import write_laz
-from zedmap_gis.model import Products
+from zedmap_gis.io import write_laz_chunks
+from zedmap_gis.model import CloudChunks, Products, cloud_chunks
 from zedmap_gis.stages import Implementation, WriterParams
 
 
@@ -23,18 +23,21 @@ class LazWriter:
         self.params = params
 
     def write(self, products: Products, out_dir: Path) -> list[Path]:
-        """Write ``points.laz`` (CRS metres = local + origin); nothing for previews or an empty cloud."""
+        """Write ``points.laz`` (CRS metres = local + origin), streaming the cloud chunk by chunk;
+        nothing for previews or an empty cloud."""
         cloud = products.cloud
-        if cloud is None or products.preview or len(cloud.points) == 0:
+        if cloud is None or products.preview or len(cloud) == 0:
             return []
         frame = products.frame
-        pts = frame.to_crs(cloud.points)
         if frame.georeferenced and frame.crs:
             crs, note = frame.crs, f"zedmap_gis: project CRS {frame.crs}"
         else:
             crs = None
             note = "zedmap_gis: local frame, not georeferenced" + ("" if frame.metric else ", arbitrary scale")
-        return [write_laz(Path(out_dir) / "points.laz", pts, cloud.colors, crs=crs, note=note)]
+        bounds = cloud.bounds if isinstance(cloud, CloudChunks) else (cloud.points.min(axis=0), None)
+        mins = frame.to_crs(bounds[0][None])[0]
+        chunks = ((frame.to_crs(c.points), c.colors) for c in cloud_chunks(cloud))
+        return [write_laz_chunks(Path(out_dir) / "points.laz", chunks, mins, crs=crs, note=note)]
 
 
 @hookimpl

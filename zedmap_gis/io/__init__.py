@@ -2,7 +2,7 @@
 
 from .atomic import atomic_path, write_json_atomic, write_text_atomic
 from .cog import read_raster, write_cog
-from .laz import read_laz, write_laz
+from .laz import read_laz, write_laz, write_laz_chunks
 
 __all__ = [
     "atomic_path",
@@ -11,5 +11,6 @@ __all__ = [
     "write_cog",
     "write_json_atomic",
     "write_laz",
+    "write_laz_chunks",
     "write_text_atomic",
 ]

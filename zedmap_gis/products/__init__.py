@@ -26,12 +26,23 @@ import numpy as np
 
 from ..depth import load_depth
 from ..georef import Similarity
-from ..model import Cluster, DepthMap, Frame, LocalFrame, PointCloud, Products, Raster, WindowResult
+from ..model import (
+    CloudChunks,
+    Cluster,
+    DepthMap,
+    Frame,
+    LocalFrame,
+    PointCloud,
+    Products,
+    Raster,
+    WindowResult,
+    cloud_chunks,
+)
 from .cameras import footprints, frame_status, local_poses
-from .dsm import DSM_NODATA, build_grid, choose_cell, drop_isolated, dsm_rasters, rasterize_max, working_gsd
+from .dsm import DSM_NODATA, IsolatedPoints, MaxRaster, build_grid, choose_cell, dsm_rasters, working_gsd
 from .grid import Grid
 from .ortho import LocalView, OrthoParams, true_ortho
-from .visibility import visibility_filter
+from .visibility import SampleClaims, visibility_filter
 
 __all__ = [
     "DSM_NODATA",
@@ -146,8 +157,23 @@ class _Views:
             yield view
 
 
+def _add_stats(total: dict[str, Any] | None, part: dict[str, Any]) -> dict[str, Any]:
+    """Visibility-filter statistics of one more chunk added to those of the chunks before."""
+    if total is None:
+        return {**part, "chunks": 1}
+    out = dict(total)
+    for k, v in part.items():
+        if k == "views":
+            out[k] = max(out[k], v)
+        elif k in ("points_in", "points_supported", "free_space_violations", "fused_points_kept",
+                   "points_out", "tiles"):
+            out[k] = out[k] + v
+    out["chunks"] += 1
+    return out
+
+
 def build_products(
-    cloud: PointCloud,
+    cloud: PointCloud | CloudChunks,
     georef: Similarity | None,
     georef_stats: dict[str, Any],
     depth_records: list[dict[str, Any]],
@@ -158,11 +184,15 @@ def build_products(
     config: Any,
     log: Callable[..., None] = _noop_log,
     ortho_params: OrthoParams | None = None,
+    spill_dir: str | Path | None = None,
 ) -> Products:
     """Georeference the fused cloud and make the DSM, count raster, true ortho and camera status.
 
-    ``cloud`` is the fuser's model-frame cloud (not kept: a caller that passes
-    its only reference lets it go once it is converted); ``georef`` maps model to the
+    ``cloud`` is the fuser's model-frame cloud, a :class:`PointCloud` or a
+    :class:`CloudChunks` store, read one chunk at a time and not kept;
+    ``spill_dir`` (optional) where the products' own chunks go (``filtered/``
+    while they are made, ``cloud/`` for the final local-frame cloud,
+    :attr:`Products.cloud`; in memory without it); ``georef`` maps model to the
     local project frame (``None`` = identity); ``depth_records`` the runner's
     records (``path`` of each ``work/depth_XXXX.npz``). ``config`` is the
     run's :class:`~zedmap_gis.config.RunConfig` (``products.dsm_cell`` metres,
@@ -188,57 +218,77 @@ def build_products(
         "georef": {**(georef_stats or {}), "similarity": georef.to_dict()},
     }
 
-    # Cloud in the local frame.
-    local = cloud_to_local(cloud, georef)
-    products.cloud = local
+    # Depth maps and the working GSD.
     s = georef.s
     fusion = dict(cloud.info)
-    del cloud  # the model-frame copy is freed here unless the caller still holds it
-    fusion["points_fused"] = fusion["points"] = len(local.points)
     if fusion.get("voxel_size"):
         fusion["voxel_size_local_m"] = float(fusion["voxel_size"]) * s
     report["fusion"] = fusion
-
-    # Depth maps and the working GSD.
     summaries = _depth_summaries(depth_records, georef, warn)
     gsd = working_gsd(x["gsd_m"] for x in summaries)
     report["depth_maps"] = summaries
     views = _Views(summaries, georef)
+    cell, cell_source = choose_cell(_config_cell(config), gsd, fusion.get("voxel_size_local_m"))
 
-    # Visibility filter (asked for by the fuser, tolerances in model metres).
-    vf = fusion.get("visibility_filter")
-    if vf and summaries and len(local.points):
-        local, vstats = visibility_filter(local, views, float(vf["support_tol"]) * s, float(vf["free_tol"]) * s,
+    # The fused cloud, one chunk at a time (a long flight's cloud never has to fit in
+    # memory): to the local frame, through the visibility filter (asked for by the fuser,
+    # tolerances in model metres), counted for the isolated-point test.
+    vf = fusion.get("visibility_filter") if summaries else None
+    claims = SampleClaims()
+    filtered = CloudChunks(Path(spill_dir) / "filtered" if spill_dir is not None else None)
+    stray = IsolatedPoints(bin_m=max(5.0, 50.0 * cell))
+    vstats: dict[str, Any] | None = None
+    n_fused = 0
+    for chunk in cloud_chunks(cloud):
+        local = cloud_to_local(chunk, georef)
+        del chunk
+        n_fused += len(local.points)
+        if vf:
+            local, st = visibility_filter(local, views, float(vf["support_tol"]) * s, float(vf["free_tol"]) * s,
                                           refine=str(vf.get("refine", "samples")), tile_points=VISIBILITY_TILE_POINTS,
-                                          workers=min(4, os.cpu_count() or 1))
-        products.cloud = local
+                                          workers=min(4, os.cpu_count() or 1), claims=claims)
+            vstats = _add_stats(vstats, st)
+        stray.add(local_frame.to_crs(local.points))
+        filtered.append(local)
+        del local
+    del cloud  # the model-frame store is not needed any more (unless the caller holds it)
+    fusion["points_fused"] = n_fused
+    if vstats is not None:
         fusion["visibility_filter"] = vstats
-        fusion["points"] = len(local.points)
+    fusion["points"] = len(filtered)
 
     # Poses, status, footprints.
     poses = local_poses(windows, georef)
     products.poses = poses
     products.frame_status = frame_status(frames, windows, clusters)
 
-    # DSM.
+    # DSM: stray points left out, the rest rasterised chunk by chunk (max height per cell).
     ground_z_local: float | None = None
-    if len(local.points):
-        pts_crs = local_frame.to_crs(local.points)
-        cell, cell_source = choose_cell(_config_cell(config), gsd, fusion.get("voxel_size_local_m"))
-        keep = drop_isolated(pts_crs, bin_m=max(5.0, 50.0 * cell))
-        dropped = int((~keep).sum())
+    kept_xy = stray.kept_bounds()
+    kept = CloudChunks(Path(spill_dir) / "cloud" if spill_dir is not None else None, info=fusion)
+    products.cloud = kept
+    if len(filtered) and kept_xy is not None:
+        grid = build_grid(kept_xy, cell, warn)
+        raster = MaxRaster(grid)
+        dropped = 0
+        for chunk in filtered:
+            pts_crs = local_frame.to_crs(chunk.points)
+            keep = stray.keep(pts_crs)
+            if not keep.all():
+                dropped += int((~keep).sum())
+                pts_crs = pts_crs[keep]
+                chunk = PointCloud(points=chunk.points[keep],
+                                   colors=chunk.colors[keep] if chunk.colors is not None else None,
+                                   normals=chunk.normals[keep] if chunk.normals is not None else None)
+            raster.add(pts_crs)
+            kept.append(chunk)
+            del chunk, pts_crs
+        filtered.discard()
         if dropped:
             warn(f"{dropped} isolated fused point(s) far from the mapped area left out of the products")
-            local = PointCloud(points=local.points[keep],
-                               colors=local.colors[keep] if local.colors is not None else None,
-                               normals=local.normals[keep] if local.normals is not None else None,
-                               info=local.info)
-            products.cloud = local
-            fusion["points"] = len(local.points)
-            pts_crs = pts_crs[keep]
-        grid = build_grid(pts_crs, cell, warn)
-        H, count = rasterize_max(pts_crs, grid)
-        del pts_crs
+        fusion["points"] = len(kept)
+        H, count = raster.result()
+        del raster
         products.dsm, products.dsm_count = dsm_rasters(H, count, grid, crs, tags)
         valid = np.isfinite(H)
         H_local = H - float(local_frame.origin[2])
@@ -254,8 +304,9 @@ def build_products(
             "valid_fraction_of_grid": float(valid.mean()),
             "z_min": float(np.nanmin(H)) if valid.any() else None,
             "z_max": float(np.nanmax(H)) if valid.any() else None,
-            "points_used": int(keep.sum()),
+            "points_used": len(kept),
             "points_dropped_isolated": dropped,
+            "cloud_chunks": kept.chunk_count,
             "count_max": int(count.max()) if count.size else 0,
             "definition": "maximum fused elevation per cell (CRS height, m); nodata where no point",
         }
@@ -271,6 +322,7 @@ def build_products(
             warn("no depth maps: no true ortho")
             report["ortho"] = {"status": "no depth maps"}
     else:
+        filtered.discard()
         warn("the fused cloud is empty: no DSM and no ortho")
         report["dsm"] = {"status": "empty cloud"}
         report["ortho"] = {"status": "empty cloud"}
@@ -291,7 +343,7 @@ def build_products(
     }
     report["products_seconds"] = round(time.perf_counter() - t0, 3)
     products.report = report
-    log("products_built", points=len(local.points),
+    log("products_built", points=len(kept),
         dsm_cells=report["dsm"].get("valid_cells"), cell_m=report["dsm"].get("cell_m"),
         ortho_coverage=report["ortho"].get("coverage_of_dsm"), seconds=report["products_seconds"])
     return products

@@ -52,19 +52,94 @@ def choose_cell(
     return nice_cell(max(cands)), "auto"
 
 
-def drop_isolated(points_crs: np.ndarray, bin_m: float, min_points: int = 5) -> np.ndarray:
-    """Mask (N,) of points kept: those in ``bin_m`` x ``bin_m`` bins holding >= ``min_points``.
+class IsolatedPoints:
+    """Finds stray fused points far from the mapped area, over a cloud seen in chunks.
 
-    Removes stray fused points far from the mapped area, which would
-    otherwise blow the grid up; the mapped area keeps every point.
+    CRS points (N, 3+) are counted in ``bin_m`` x ``bin_m`` bins (aligned on
+    multiples of ``bin_m``); a point is *kept* when its bin holds at least
+    ``min_points``. Stray points would otherwise blow the grid up; the
+    mapped area keeps every point. Memory: one entry per occupied bin.
     """
-    pts = np.asarray(points_crs, dtype=np.float64)
-    if len(pts) == 0:
-        return np.zeros(0, bool)
-    ij = np.floor((pts[:, :2] - pts[:, :2].min(axis=0)) / bin_m).astype(np.int64)
-    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
-    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-    return counts[inv] >= min_points
+
+    def __init__(self, bin_m: float, min_points: int = 5) -> None:
+        self.bin_m = float(bin_m)
+        self.min_points = int(min_points)
+        self._keys = np.zeros(0, np.int64)
+        self._counts = np.zeros(0, np.int64)
+        self._lo = np.zeros((0, 2))
+        self._hi = np.zeros((0, 2))
+
+    def _key(self, pts: np.ndarray) -> np.ndarray:
+        ij = np.floor(np.asarray(pts, dtype=np.float64)[:, :2] / self.bin_m).astype(np.int64)
+        return (ij[:, 0] << 32) + (ij[:, 1] + (1 << 31))
+
+    def add(self, points_crs: np.ndarray) -> None:
+        """Count a chunk of CRS points (metres)."""
+        if len(points_crs) == 0:
+            return
+        xy = np.asarray(points_crs, dtype=np.float64)[:, :2]
+        keys = np.concatenate([self._key(xy), self._keys])
+        counts = np.concatenate([np.ones(len(xy), np.int64), self._counts])
+        lo = np.concatenate([xy, self._lo])
+        hi = np.concatenate([xy, self._hi])
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        start = np.r_[0, np.nonzero(keys[1:] != keys[:-1])[0] + 1]
+        self._keys = keys[start]
+        self._counts = np.add.reduceat(counts[order], start)
+        self._lo = np.minimum.reduceat(lo[order], start, axis=0)
+        self._hi = np.maximum.reduceat(hi[order], start, axis=0)
+
+    def keep(self, points_crs: np.ndarray) -> np.ndarray:
+        """Mask (N,) of the points in well-populated bins (every point must have been added)."""
+        if len(points_crs) == 0:
+            return np.zeros(0, bool)
+        pos = np.searchsorted(self._keys, self._key(points_crs))
+        pos = np.minimum(pos, len(self._keys) - 1)
+        return self._counts[pos] >= self.min_points
+
+    def kept_bounds(self) -> np.ndarray | None:
+        """(2, 2) CRS xy min / max of the kept points, ``None`` when none is kept."""
+        ok = self._counts >= self.min_points
+        if not ok.any():
+            return None
+        return np.array([self._lo[ok].min(axis=0), self._hi[ok].max(axis=0)])
+
+
+def drop_isolated(points_crs: np.ndarray, bin_m: float, min_points: int = 5) -> np.ndarray:
+    """Mask (N,) of points kept: those in ``bin_m`` x ``bin_m`` bins holding >= ``min_points``
+    (:class:`IsolatedPoints` on one chunk)."""
+    finder = IsolatedPoints(bin_m, min_points)
+    finder.add(points_crs)
+    return finder.keep(points_crs)
+
+
+class MaxRaster:
+    """Maximum height and point count per cell of ``grid``, accumulated over chunks of CRS points."""
+
+    def __init__(self, grid: Grid) -> None:
+        self.grid = grid
+        self._H = np.full(grid.rows * grid.cols, -np.inf)
+        self._count = np.zeros(grid.rows * grid.cols, np.int64)
+
+    def cells(self, points_crs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat cell index of the points inside the grid, and which points those are (mask)."""
+        row, col, inside = self.grid.index(points_crs)
+        return (row * self.grid.cols + col)[inside], inside
+
+    def add(self, points_crs: np.ndarray) -> None:
+        """Add CRS points (N, 3) metres; points outside the grid are ignored."""
+        pts = np.asarray(points_crs, dtype=np.float64)
+        if len(pts) == 0:
+            return
+        flat, inside = self.cells(pts)
+        np.maximum.at(self._H, flat, pts[inside, 2])
+        self._count += np.bincount(flat, minlength=self._H.size)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(H, count)``: (rows, cols) float64 CRS heights (NaN where no point) and int64 counts."""
+        H = np.where(np.isfinite(self._H), self._H, np.nan)
+        return H.reshape(self.grid.shape), self._count.reshape(self.grid.shape).copy()
 
 
 def rasterize_max(points_crs: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
@@ -73,17 +148,9 @@ def rasterize_max(points_crs: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.nd
     Returns ``(H, count)``: ``H`` (rows, cols) float64 CRS heights, NaN where
     no point fell; ``count`` (rows, cols) int64.
     """
-    pts = np.asarray(points_crs, dtype=np.float64)
-    H = np.full(grid.rows * grid.cols, -np.inf)
-    count = np.zeros(grid.rows * grid.cols, np.int64)
-    if len(pts):
-        row, col, inside = grid.index(pts)
-        flat = (row * grid.cols + col)[inside]
-        z = pts[inside, 2]
-        np.maximum.at(H, flat, z)
-        count += np.bincount(flat, minlength=H.size)
-    H[~np.isfinite(H)] = np.nan
-    return H.reshape(grid.shape), count.reshape(grid.shape)
+    acc = MaxRaster(grid)
+    acc.add(points_crs)
+    return acc.result()
 
 
 def build_grid(points_crs: np.ndarray, cell: float, warn: Callable[[str], None] | None = None) -> Grid:

@@ -65,6 +65,30 @@ class _State:
                    np.full(n, -1, np.int64), pts.copy(), np.zeros((n, 3), np.uint8))
 
 
+class SampleClaims:
+    """The depth samples already output, across calls of :func:`visibility_filter` on the
+    chunks of one cloud: one bit per depth-map pixel (views in the same order every call),
+    so that a sample supporting points of two chunks is output once."""
+
+    def __init__(self) -> None:
+        self._bits = np.zeros(0, np.uint8)
+
+    def claim(self, keys: np.ndarray) -> np.ndarray:
+        """Mask of the (distinct) sample keys not claimed before; they are claimed now."""
+        keys = np.asarray(keys, dtype=np.int64)
+        if len(keys) == 0:
+            return np.zeros(0, bool)
+        byte = keys >> 3
+        need = int(byte.max()) + 1
+        if need > len(self._bits):
+            self._bits = np.concatenate([self._bits, np.zeros(max(need - len(self._bits), len(self._bits)),
+                                                              np.uint8)])
+        bit = np.left_shift(1, keys & 7).astype(np.uint8)
+        new = (self._bits[byte] & bit) == 0
+        np.bitwise_or.at(self._bits, byte[new], bit[new])
+        return new
+
+
 def visibility_filter(
     cloud: PointCloud,
     views: Iterable[LocalView],
@@ -74,6 +98,7 @@ def visibility_filter(
     chunk: int = 2_000_000,
     tile_points: int = 0,
     workers: int = 1,
+    claims: SampleClaims | None = None,
 ) -> tuple[PointCloud, dict[str, Any]]:
     """The filtered (and refined) cloud, local frame, and statistics (tolerances in metres).
 
@@ -86,7 +111,9 @@ def visibility_filter(
     the products' view store); with ``tile_points`` 0 it may be iterated
     once. ``workers`` > 1 filters that many tiles at a time in threads (NumPy
     and OpenCV release the GIL in the heavy loops). The input cloud is not
-    modified.
+    modified. A cloud too large for memory is filtered chunk by chunk, with
+    one ``claims`` shared by the calls (samples are then output once across
+    chunks, as across tiles).
     """
     if refine not in REFINE_MODES:
         raise ValueError(f"refine must be one of {', '.join(REFINE_MODES)}, not {refine!r}")
@@ -129,11 +156,13 @@ def visibility_filter(
     # soon as it is copied: the peak is the tiles' parts plus one attribute.
     bounds = np.cumsum([0] + [len(p[0]) for p in parts])
     sel = None
-    if refine != "none" and len(tiles) > 1:
-        key = np.concatenate(keys)
+    if refine != "none" and (len(tiles) > 1 or claims is not None):
+        key = np.concatenate(keys) if keys else np.zeros(0, np.int64)
         keys.clear()
         sel = np.zeros(len(key), bool)
         sel[np.unique(key, return_index=True)[1]] = True
+        if claims is not None:
+            sel[sel] = claims.claim(key[sel])
         del key
 
     def gather(j: int, empty: np.ndarray | None) -> np.ndarray | None:
