@@ -83,6 +83,17 @@ def to_model(pose_local: Pose, depth_local: np.ndarray, georef: Similarity) -> t
     return Pose(R=R, C=C), (depth_local / georef.s).astype(np.float32)
 
 
+def fuse_and_save(fuser: Any, depth_maps: list[DepthMap], work: Path) -> list[dict[str, Any]]:
+    """Integrate each depth map and save it under ``work`` as the runner does; the depth records."""
+    records = []
+    for dm in depth_maps:
+        fuser.integrate(dm)
+        path = work / f"depth_{dm.cluster:04d}.npz"
+        save_depth(path, dm)
+        records.append({"cluster": dm.cluster, "frame": dm.frame, "path": str(path)})
+    return records
+
+
 def make_products(
     out: Path,
     depth_maps: list[DepthMap],
@@ -100,12 +111,7 @@ def make_products(
     ctx = StageContext(out_dir=out)
     impl = registry.get("fuser", "tsdf").impl
     fuser = registry.create("fuser", "tsdf", impl.params_type(**(fuser_params or {})), ctx)
-    records = []
-    for dm in depth_maps:
-        fuser.integrate(dm)
-        path = work / f"depth_{dm.cluster:04d}.npz"
-        save_depth(path, dm)
-        records.append({"cluster": dm.cluster, "frame": dm.frame, "path": str(path)})
+    records = fuse_and_save(fuser, depth_maps, work)
     cloud = fuser.finalize()
     products = build_products(
         cloud=cloud, georef=georef, georef_stats={"status": "test"}, depth_records=records,
@@ -695,12 +701,7 @@ def test_long_flight_cloud_streams_through_disk(tmp_path: Path) -> None:
     work.mkdir(parents=True)
     fuser = registry.create("fuser", "tsdf", impl.params_type(release_distance=60.0, release_after=0,
                                                               release_batch=32), StageContext(out_dir=out))
-    records = []
-    for dm in views:
-        fuser.integrate(dm)
-        path = work / f"depth_{dm.cluster:04d}.npz"
-        save_depth(path, dm)
-        records.append({"cluster": dm.cluster, "frame": dm.frame, "path": str(path)})
+    records = fuse_and_save(fuser, views, work)
     cloud = fuser.finalize()
     spilled = sorted((work / "fusion").glob("chunk_*.npz"))
     assert cloud.info["releases"] >= 2 and len(spilled) == cloud.chunk_count - 1 >= 2
