@@ -374,6 +374,11 @@ class TSDFFuser:
         idx = buf[new].to(o3c.int64)
         for name in ("tsdf", "weight", "color"):
             attr = self._vbg.attribute(name)
+            if attr.device.get_type() == o3c.Device.DeviceType.CPU:
+                # A NumPy view of the CPU buffer: NumPy's fancy assignment is about 20 x
+                # faster than Open3D's indexed tensor assignment.
+                attr.numpy()[idx.numpy()] = 0
+                continue
             shape = (int(idx.shape[0]), *[int(x) for x in attr.shape[1:]])
             attr[idx] = o3c.Tensor.zeros(shape, attr.dtype, attr.device)
 
@@ -411,12 +416,11 @@ class TSDFFuser:
             last = np.fromiter((self._touched.get(k, 0) for k in packed.tolist()), np.int64, len(packed))
             far |= last <= self._maps - self.params.release_after
         n_far = int(far.sum())
-        # An extraction scans the whole live grid: release only once the far blocks are a
-        # good share of it, so the scans cost about as much as the final extraction.
+        # Release in batches: each one copies the far blocks (and their neighbours) out.
         if n_far == 0 or (not force and n_far < max(self.params.release_batch,
                                                     int(self.params.release_share * len(keys)))):
             return 0
-        pts, cols, nrm = self._extract()
+        pts, cols, nrm = self._extract(grid=self._subgrid(keys, packed, keys[far]))
         if len(pts):
             pkeys = np.floor(pts / bs).astype(np.int64)
             sel = np.isin(self._pack(pkeys), packed[far])
@@ -433,22 +437,48 @@ class TSDFFuser:
                   released_points=self._released_points)
         return n_far
 
-    def _extract(self, per_block: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Surface points of the live grid: (N, 3) float64, (N, 3) uint8, (N, 3) float32.
+    def _subgrid(self, keys: np.ndarray, packed: np.ndarray, wanted: np.ndarray) -> Any:
+        """A new grid holding copies of the ``wanted`` blocks (keys (M, 3)) and of their live
+        neighbours (26-neighbourhood): extracting it gives the wanted blocks' surface points
+        exactly as the whole grid would (the zero crossings, normals and colours of a voxel
+        use only its neighbours), at the cost of the blocks copied rather than the whole grid.
+        ``keys`` / ``packed``: every live block's key and packed key."""
+        o3c = self._o3c
+        steps = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        ring = np.unique(self._pack((wanted[:, None, :] + steps[None]).reshape(-1, 3)))
+        take = keys[np.isin(packed, ring)].astype(np.int32)
+        hm = self._vbg.hashmap()
+        buf, _ = hm.find(o3c.Tensor(take).to(self._device))
+        idx = buf.to(o3c.int64)
+        grid = self._new_grid(len(take) + 16)
+        values = []
+        for name in ("tsdf", "weight", "color"):
+            attr = self._vbg.attribute(name)
+            if attr.device.get_type() == o3c.Device.DeviceType.CPU:
+                values.append(o3c.Tensor(attr.numpy()[idx.numpy()]))
+            else:
+                values.append(attr[idx])
+        grid.hashmap().insert(o3c.Tensor(take).to(self._device), values)
+        return grid
 
-        ``per_block`` the first guess of points per live block (default: one surface
+    def _extract(self, per_block: int | None = None, grid: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Surface points of the live grid (or of ``grid``): (N, 3) float64, (N, 3) uint8, (N, 3) float32.
+
+        ``per_block`` the first guess of points per block (default: one surface
         layer, ``block_resolution`` squared)."""
-        if self._vbg is None or self.active_blocks == 0:
+        grid = self._vbg if grid is None else grid
+        blocks = 0 if grid is None else int(grid.hashmap().size())
+        if blocks == 0:
             return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32)
-        # Open3D sizes its output buffers for every voxel of the live blocks unless given an
+        # Open3D sizes its output buffers for every voxel of the blocks unless given an
         # estimate (a GB for 60 000 blocks), and silently truncates at the estimate: start at
         # one surface layer per block and double while the output comes back full.
         if per_block is None:
             per_block = int(self.params.block_resolution) ** 2
-        estimate = max(1024, self.active_blocks * per_block)
-        cap = self.active_blocks * int(self.params.block_resolution) ** 3
+        estimate = max(1024, blocks * per_block)
+        cap = blocks * int(self.params.block_resolution) ** 3
         while True:
-            pcd = self._vbg.extract_point_cloud(float(self.params.weight_threshold), int(estimate))
+            pcd = grid.extract_point_cloud(float(self.params.weight_threshold), int(estimate))
             n = 0 if pcd.is_empty() else int(pcd.point.positions.shape[0])
             if n < estimate or estimate >= cap:
                 break
