@@ -71,8 +71,10 @@ class TSDFParams(FuserParams):
     widths; negative = never); ``release_after`` maps: blocks untouched by the
     last this many integrated maps are extracted and freed (0 = never);
     ``release_batch`` release only once at least this many blocks, and at
-    least ``release_share`` of the live ones, are due (an extraction scans the
-    whole live grid, so releases are batched); ``device``
+    least ``release_share`` of the live ones, are due (releases are batched);
+    ``release_copy_blocks`` released blocks are copied out (with their
+    neighbours) and extracted this many at a time (bounds the copy's memory,
+    about 10 kB per block); ``device``
     Open3D's device string. ``visibility_filter`` asks the products stage to
     keep only fused points that a depth map supports (within
     ``support_tolerance`` x ``sdf_trunc``) and that no depth map sees through
@@ -99,6 +101,7 @@ class TSDFParams(FuserParams):
     release_after: int = 4
     release_batch: int = 256
     release_share: float = 0.4
+    release_copy_blocks: int = 4096
     device: str = "CPU:0"
     visibility_filter: bool = True
     support_tolerance: float = 0.35
@@ -116,6 +119,8 @@ class TSDFParams(FuserParams):
             raise ValueError("block_resolution must be >= 2, block_count >= 1 and capacity_maps > 0")
         if not 0.0 <= self.release_share < 1.0:
             raise ValueError("release_share must be in [0, 1)")
+        if self.release_copy_blocks < 1:
+            raise ValueError("release_copy_blocks must be >= 1")
         if self.release_depths <= 0 or self.release_batch < 1 or self.release_after < 0:
             raise ValueError("release_depths must be > 0, release_batch >= 1 and release_after >= 0")
         if self.refine not in ("samples", "sample", "none"):
@@ -420,13 +425,20 @@ class TSDFFuser:
         if n_far == 0 or (not force and n_far < max(self.params.release_batch,
                                                     int(self.params.release_share * len(keys)))):
             return 0
-        pts, cols, nrm = self._extract(grid=self._subgrid(keys, packed, keys[far]))
-        if len(pts):
-            pkeys = np.floor(pts / bs).astype(np.int64)
-            sel = np.isin(self._pack(pkeys), packed[far])
-            if sel.any():
-                self._released.append(PointCloud(points=pts[sel], colors=cols[sel], normals=nrm[sel]))
-                self._released_points += int(sel.sum())
+        # In spatial batches (x-major order), each copied out with its neighbours and extracted
+        # on its own: the copies stay a few thousand blocks, whatever the release's size.
+        far_keys = keys[far]
+        far_keys = far_keys[np.lexsort((far_keys[:, 2], far_keys[:, 1], far_keys[:, 0]))]
+        step = int(self.params.release_copy_blocks)
+        for s in range(0, n_far, step):
+            batch = far_keys[s:s + step]
+            pts, cols, nrm = self._extract(grid=self._subgrid(keys, packed, batch))
+            if len(pts):
+                sel = np.isin(self._pack(np.floor(pts / bs).astype(np.int64)), self._pack(batch))
+                if sel.any():
+                    self._released.append(PointCloud(points=pts[sel], colors=cols[sel], normals=nrm[sel]))
+                    self._released_points += int(sel.sum())
+            del pts, cols, nrm
         o3c = self._o3c
         self._vbg.hashmap().erase(o3c.Tensor(keys[far].astype(np.int32)).to(self._device))
         for k in packed[far].tolist():
@@ -455,7 +467,7 @@ class TSDFFuser:
         for name in ("tsdf", "weight", "color"):
             attr = self._vbg.attribute(name)
             if attr.device.get_type() == o3c.Device.DeviceType.CPU:
-                values.append(o3c.Tensor(attr.numpy()[idx.numpy()]))
+                values.append(o3c.Tensor.from_numpy(attr.numpy()[idx.numpy()]))  # one copy, shared
             else:
                 values.append(attr[idx])
         grid.hashmap().insert(o3c.Tensor(take).to(self._device), values)
