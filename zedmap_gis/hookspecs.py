@@ -79,7 +79,10 @@ def zedmap_gis_fusers() -> list[Implementation]:
     """Depth-map fusers (protocol :class:`~zedmap_gis.stages.Fuser`).
 
     Integrate each depth map as its cluster finishes and return a point
-    cloud (local world metres, RGB).
+    cloud (model-frame metres, RGB): a :class:`~zedmap_gis.model.PointCloud`
+    or, for clouds larger than memory, a
+    :class:`~zedmap_gis.model.CloudChunks` store that the products stage
+    reads one chunk at a time.
     """
 
 

@@ -599,7 +599,13 @@ class Raster:
 
 @dataclass
 class Products:
-    """Everything the writers turn into files."""
+    """Everything the writers turn into files.
+
+    ``cloud`` is the final cloud in the local frame (metres): from the
+    pipeline a :class:`CloudChunks` store (iterate it, or use
+    :func:`cloud_chunks`, which takes either kind; :meth:`CloudChunks.load`
+    only when it fits in memory).
+    """
 
     frame: LocalFrame
     dsm: Raster | None = None
