@@ -9,6 +9,7 @@ rotations ``R`` with camera centres ``C``.
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -496,8 +497,12 @@ class CloudChunks:
             for old in self.directory.glob("chunk_*.npz"):
                 old.unlink()
 
-    def append(self, cloud: PointCloud) -> None:
-        """Add a chunk (nothing for an empty one); on disk it is written before this returns."""
+    def append(self, cloud: PointCloud, file: Path | None = None) -> None:
+        """Add a chunk (nothing for an empty one); on disk it is written before this returns.
+
+        ``file``: a chunk file of another store holding exactly ``cloud``; it is
+        moved into this store's directory instead of written again (that store
+        must not read it afterwards)."""
         n = len(cloud.points)
         if n == 0:
             return
@@ -508,12 +513,16 @@ class CloudChunks:
         if self.directory is None:
             self._items.append(cloud)
             return
+        path = self.directory / f"chunk_{len(self._items):05d}.npz"
+        if file is not None:
+            os.replace(file, path)
+            self._items.append(path)
+            return
         arrays = {"points": pts}
         if cloud.colors is not None:
             arrays["colors"] = np.asarray(cloud.colors, dtype=np.uint8)
         if cloud.normals is not None:
             arrays["normals"] = np.asarray(cloud.normals, dtype=np.float32)
-        path = self.directory / f"chunk_{len(self._items):05d}.npz"
         np.savez(path, **arrays)
         self._items.append(path)
 
@@ -530,13 +539,18 @@ class CloudChunks:
         return (self._lo.copy(), self._hi.copy()) if self._count else None
 
     def __iter__(self) -> Iterator[PointCloud]:
+        for cloud, _ in self.entries():
+            yield cloud
+
+    def entries(self) -> Iterator[tuple[PointCloud, Path | None]]:
+        """Each chunk with its file (``None`` for one kept in memory)."""
         for item in self._items:
             if isinstance(item, PointCloud):
-                yield item
+                yield item, None
                 continue
             with np.load(item) as z:
                 yield PointCloud(points=z["points"], colors=z["colors"] if "colors" in z.files else None,
-                                 normals=z["normals"] if "normals" in z.files else None)
+                                 normals=z["normals"] if "normals" in z.files else None), item
 
     def with_chunk(self, cloud: PointCloud, info: dict[str, Any] | None = None) -> CloudChunks:
         """A new in-memory store sharing this one's chunks (files included) plus ``cloud``."""

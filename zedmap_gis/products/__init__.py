@@ -271,17 +271,18 @@ def build_products(
         grid = build_grid(kept_xy, cell, warn)
         raster = MaxRaster(grid)
         dropped = 0
-        for chunk in filtered:
+        for chunk, file in filtered.entries():
             pts_crs = local_frame.to_crs(chunk.points)
             keep = stray.keep(pts_crs)
             if not keep.all():
+                file = None  # rewritten below: not the same points any more
                 dropped += int((~keep).sum())
                 pts_crs = pts_crs[keep]
                 chunk = PointCloud(points=chunk.points[keep],
                                    colors=chunk.colors[keep] if chunk.colors is not None else None,
                                    normals=chunk.normals[keep] if chunk.normals is not None else None)
             raster.add(pts_crs)
-            kept.append(chunk)
+            kept.append(chunk, file)
             del chunk, pts_crs
         filtered.discard()
         if dropped:
