@@ -190,9 +190,10 @@ def build_products(
 
     ``cloud`` is the fuser's model-frame cloud, a :class:`PointCloud` or a
     :class:`CloudChunks` store, read one chunk at a time and not kept;
-    ``spill_dir`` (optional) where the products' own chunks go (``filtered/``
-    while they are made, ``cloud/`` for the final local-frame cloud,
-    :attr:`Products.cloud`; in memory without it); ``georef`` maps model to the
+    ``spill_dir`` (optional) where the products' own chunks go when the cloud
+    comes in several chunks (``filtered/`` while they are made, ``cloud/`` for
+    the final local-frame cloud, :attr:`Products.cloud`; in memory without it,
+    or for a one-chunk cloud); ``georef`` maps model to the
     local project frame (``None`` = identity); ``depth_records`` the runner's
     records (``path`` of each ``work/depth_XXXX.npz``). ``config`` is the
     run's :class:`~zedmap_gis.config.RunConfig` (``products.dsm_cell`` metres,
@@ -235,6 +236,10 @@ def build_products(
     # tolerances in model metres), counted for the isolated-point test.
     vf = fusion.get("visibility_filter") if summaries else None
     claims = SampleClaims()
+    if not isinstance(cloud, CloudChunks) or cloud.chunk_count <= 1:
+        # One chunk is the fuser's live grid, already in memory and bounded by the grid's
+        # capacity: its products stay in memory too (no disk round trip for short flights).
+        spill_dir = None
     filtered = CloudChunks(Path(spill_dir) / "filtered" if spill_dir is not None else None)
     stray = IsolatedPoints(bin_m=max(5.0, 50.0 * cell))
     vstats: dict[str, Any] | None = None
