@@ -39,6 +39,7 @@ from zedmap_gis.georef import Similarity
 from zedmap_gis.model import (
     BAStats,
     CameraModel,
+    CloudChunks,
     Cluster,
     DepthMap,
     Frame,
@@ -52,7 +53,7 @@ from zedmap_gis.products import OrthoParams, build_products, local_view
 from zedmap_gis.products.dsm import DSM_NODATA, rasterize_max
 from zedmap_gis.products.grid import Grid
 from zedmap_gis.products.ortho import true_ortho
-from zedmap_gis.products.preview import PREVIEW_FILES, write_previews
+from zedmap_gis.products.preview import PREVIEW_FILES, build_preview, write_previews
 from zedmap_gis.products.visibility import visibility_filter
 from zedmap_gis.runner import Runner
 from zedmap_gis.stages import StageContext
@@ -825,6 +826,34 @@ def test_distorted_depth_integrates_at_true_positions() -> None:
 # --------------------------------------------------------------------------
 # Live previews
 # --------------------------------------------------------------------------
+def test_preview_of_a_chunked_cloud_equals_the_whole(tmp_path: Path) -> None:
+    """The live preview reads the fuser's store chunk by chunk (some on disk): the same DSM and
+    highest-point colours as the cloud in one piece (ties to the later point, as in one piece)."""
+    views = box_views(4, 15.0, 192, Similarity())
+    registry = load_registry()
+    fuser = registry.create("fuser", "tsdf", registry.get("fuser", "tsdf").impl.params_type(), None)
+    for v in views:
+        fuser.integrate(v)
+    whole = fuser.snapshot().load()
+    part = np.arange(len(whole.points)) * 3 // len(whole.points)  # three runs of the cloud's order
+    store = CloudChunks(tmp_path / "chunks", info=whole.info)
+    for k in range(3):
+        sel = part == k
+        chunk = PointCloud(points=whole.points[sel], colors=whole.colors[sel], normals=whole.normals[sel])
+        if k < 2:
+            store.append(chunk)
+        else:
+            store = store.with_chunk(chunk)
+    assert store.chunk_count == 3 and len(list((tmp_path / "chunks").glob("chunk_*.npz"))) == 2
+    lf = LocalFrame(crs="EPSG:32633", origin=np.array([533000.0, 5213000.0, 350.0]))
+    a = build_preview(whole, None, lf)
+    b = build_preview(store, None, lf)
+    assert a.dsm.transform == b.dsm.transform
+    np.testing.assert_array_equal(a.dsm.data, b.dsm.data)
+    np.testing.assert_array_equal(a.ortho.data, b.ortho.data)
+    assert (a.ortho.data[3] == 255).sum() > 1000
+
+
 def test_preview_rewrite_is_atomic(tmp_path: Path) -> None:
     """A reader polling the previews during rewrites always opens a complete file."""
     views = box_views(4, 15.0, 192, Similarity())

@@ -74,7 +74,7 @@ def build_preview(
         fs = flat[order]
         last = np.r_[fs[1:] != fs[:-1], True]
         cells, zmax = fs[last], z[order][last]
-        higher = zmax > top[cells]
+        higher = zmax >= top[cells]  # ties go to the later point, as within a chunk
         top[cells[higher]] = zmax[higher]
         rgb[cells[higher]] = np.asarray(colors)[inside][order][last][higher]
     H, count = raster.result()
