@@ -53,7 +53,7 @@ from zedmap_gis.products import OrthoParams, build_products, local_view
 from zedmap_gis.products.dsm import DSM_NODATA, rasterize_max
 from zedmap_gis.products.grid import Grid
 from zedmap_gis.products.ortho import true_ortho
-from zedmap_gis.products.preview import PREVIEW_FILES, build_preview, write_previews
+from zedmap_gis.products.preview import PREVIEW_FILES, PreviewMosaic, build_preview, write_previews
 from zedmap_gis.products.visibility import visibility_filter
 from zedmap_gis.runner import Runner
 from zedmap_gis.stages import StageContext
@@ -852,6 +852,39 @@ def test_preview_of_a_chunked_cloud_equals_the_whole(tmp_path: Path) -> None:
     np.testing.assert_array_equal(a.dsm.data, b.dsm.data)
     np.testing.assert_array_equal(a.ortho.data, b.ortho.data)
     assert (a.ortho.data[3] == 255).sum() > 1000
+
+
+def test_live_preview_draws_released_points_once(tmp_path: Path) -> None:
+    """Kept between previews, the mosaic draws each released chunk once and redraws only the live
+    part, with the same result as a preview drawn from scratch; a georeferencing that moves the
+    drawn points by more than half a cell redraws everything."""
+    views = box_views(24, 12.0, 192, Similarity(), y0=-140.0)
+    registry = load_registry()
+    impl = registry.get("fuser", "tsdf").impl
+    fuser = registry.create("fuser", "tsdf", impl.params_type(release_distance=60.0, release_after=0,
+                                                              release_batch=32), StageContext(out_dir=tmp_path))
+    lf = LocalFrame(crs="EPSG:32633", origin=np.array([533000.0, 5213000.0, 350.0]))
+    mosaic = PreviewMosaic()
+    compared = 0
+    for k, v in enumerate(views):
+        fuser.integrate(v)
+        if k % 3 != 2:
+            continue
+        snap = fuser.snapshot()
+        a, b = mosaic.build(snap, None, lf), build_preview(snap, None, lf)
+        assert a.dsm.transform == b.dsm.transform
+        np.testing.assert_array_equal(a.dsm.data, b.dsm.data)
+        np.testing.assert_array_equal(a.ortho.data, b.ortho.data)
+        compared += snap.settled > 0
+    assert compared >= 3 and mosaic.redraws == 1  # released chunks were reused, never redrawn
+    cell = a.report["preview"]["cell_m"]
+    small = Similarity(t=np.array([0.2 * cell, 0.0, 0.0]))
+    mosaic.build(snap, small, lf)
+    assert mosaic.redraws == 1
+    big = Similarity(R=Rotation.from_euler("z", 2.0, degrees=True).as_matrix())
+    a, b = mosaic.build(snap, big, lf), build_preview(snap, big, lf)
+    assert mosaic.redraws == 2
+    np.testing.assert_array_equal(a.dsm.data, b.dsm.data)
 
 
 def test_preview_rewrite_is_atomic(tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -483,6 +484,12 @@ class CloudChunks:
     total number of points, ``bounds`` their (min xyz, max xyz), ``info``
     JSON-ready statistics of the producer. A directory is emptied of old
     chunks when the store is made.
+
+    A store only grows: a chunk never changes once appended. ``lineage``
+    names a store and the views made from it by :meth:`with_chunk`, and
+    ``settled`` says how many leading chunks belong to that lineage (all of
+    a store's own; a view's extra chunk does not), so that a consumer such as
+    the live preview can tell which chunks it has already seen.
     """
 
     def __init__(self, directory: str | Path | None = None, info: dict[str, Any] | None = None) -> None:
@@ -492,6 +499,8 @@ class CloudChunks:
         self._count = 0
         self._lo = np.full(3, np.inf)
         self._hi = np.full(3, -np.inf)
+        self.lineage = uuid.uuid4().hex
+        self._view_of: int | None = None  # chunks shared with the store a view was made from
         if self.directory is not None:
             self.directory.mkdir(parents=True, exist_ok=True)
             for old in self.directory.glob("chunk_*.npz"):
@@ -534,6 +543,11 @@ class CloudChunks:
         return len(self._items)
 
     @property
+    def settled(self) -> int:
+        """Leading chunks that belong to :attr:`lineage` (and will not change)."""
+        return len(self._items) if self._view_of is None else self._view_of
+
+    @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(min xyz, max xyz) of all points (metres), ``None`` when empty."""
         return (self._lo.copy(), self._hi.copy()) if self._count else None
@@ -544,19 +558,24 @@ class CloudChunks:
 
     def entries(self) -> Iterator[tuple[PointCloud, Path | None]]:
         """Each chunk with its file (``None`` for one kept in memory)."""
-        for item in self._items:
-            if isinstance(item, PointCloud):
-                yield item, None
-                continue
-            with np.load(item) as z:
-                yield PointCloud(points=z["points"], colors=z["colors"] if "colors" in z.files else None,
-                                 normals=z["normals"] if "normals" in z.files else None), item
+        for i, item in enumerate(self._items):
+            yield self.chunk(i), (item if isinstance(item, Path) else None)
+
+    def chunk(self, i: int) -> PointCloud:
+        """Chunk ``i`` (read from its file when on disk)."""
+        item = self._items[i]
+        if isinstance(item, PointCloud):
+            return item
+        with np.load(item) as z:
+            return PointCloud(points=z["points"], colors=z["colors"] if "colors" in z.files else None,
+                              normals=z["normals"] if "normals" in z.files else None)
 
     def with_chunk(self, cloud: PointCloud, info: dict[str, Any] | None = None) -> CloudChunks:
         """A new in-memory store sharing this one's chunks (files included) plus ``cloud``."""
         out = CloudChunks(None, info if info is not None else self.info)
         out._items = list(self._items)
         out._count, out._lo, out._hi = self._count, self._lo.copy(), self._hi.copy()
+        out.lineage, out._view_of = self.lineage, self.settled
         out.append(cloud)
         return out
 
@@ -583,6 +602,7 @@ class CloudChunks:
         self._items.clear()
         self._count = 0
         self._lo, self._hi = np.full(3, np.inf), np.full(3, -np.inf)
+        self.lineage, self._view_of = uuid.uuid4().hex, None
 
 
 def cloud_chunks(cloud: PointCloud | CloudChunks) -> Iterator[PointCloud]:

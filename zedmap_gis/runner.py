@@ -185,6 +185,7 @@ class Runner:
         self._maps_done = 0  # depth maps fused (any thread)
         self._count_lock = threading.Lock()
         self._preview_lock = threading.Lock()
+        self._preview_mosaic: Any = None  # the live previews' drawing (zedmap watch)
 
         self.context = StageContext(out_dir=self.out_dir, log=self.log, config=config.to_dict())
         self.clusterer = Clusterer(
@@ -554,14 +555,18 @@ class Runner:
             self._preview_lock.release()
 
     def _write_previews(self) -> None:
-        from .products.preview import write_previews
+        from .products.preview import PreviewMosaic, write_previews
+
+        if getattr(self, "_preview_mosaic", None) is None:
+            self._preview_mosaic = PreviewMosaic()  # what earlier previews drew, kept for the next
 
         t = time.monotonic()
         try:
             with self._fuse_lock:
                 cloud = self.stages["fuser"].snapshot()
             georef = self._solver.georef if self._solver is not None else None
-            paths = write_previews(self.out_dir, cloud, georef, self.local_frame, self.config)
+            paths = write_previews(self.out_dir, cloud, georef, self.local_frame, self.config,
+                                   mosaic=self._preview_mosaic)
         except Exception as exc:  # a preview must never stop a live flight
             logger.debug("preview failed", exc_info=True)
             self.log("preview_failed", level="warning",
