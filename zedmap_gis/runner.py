@@ -574,6 +574,7 @@ class Runner:
             return
         self.timer.add("previews", time.monotonic() - t)
         self.log("preview_written", maps=self._maps_done, points=len(cloud),
+                 redraws=self._preview_mosaic.redraws, seconds=round(time.monotonic() - t, 3),
                  paths=[str(p) for p in paths])
 
     # ------------------------------------------------------------------

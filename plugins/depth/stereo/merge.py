@@ -8,7 +8,6 @@ expected precision of each depth: ``sigma_z / z = sigma_d / d``.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -143,9 +142,11 @@ def merge_pairs(
         if len(depths) == 1:
             agree = finite
         else:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels
-                med = np.nanmedian(np.where(finite, Z, np.nan), axis=0)
+            # Only pixels with a finite depth (no all-NaN slices: no warning, and
+            # warnings.catch_warnings is not thread-safe with depth maps in threads).
+            seen = finite.any(axis=0)
+            med = np.full(Z.shape[1:], np.nan, np.float32)
+            med[seen] = np.nanmedian(np.where(finite, Z, np.nan)[:, seen], axis=0)
             dev = np.abs(Z - med[None]) / med[None]
             tol = np.maximum(np.float32(rel_tol), np.float32(k_sigma) * rel)
             agree = finite & ((dev <= tol) | (n_valid == 1)[None])
