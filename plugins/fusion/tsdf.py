@@ -74,7 +74,10 @@ class TSDFParams(FuserParams):
     least ``release_share`` of the live ones, are due (releases are batched);
     ``release_copy_blocks`` released blocks are copied out (with their
     neighbours) and extracted this many at a time (bounds the copy's memory,
-    about 10 kB per block); ``device``
+    about 6 kB per block); ``compact_voxels`` stores the voxels' weight and
+    colour as uint16 instead of float32 (12 instead of 20 bytes per voxel: the
+    grid's memory falls by 40 %; the same fused points, colours within
+    rounding); ``device``
     Open3D's device string. ``visibility_filter`` asks the products stage to
     keep only fused points that a depth map supports (within
     ``support_tolerance`` x ``sdf_trunc``) and that no depth map sees through
@@ -102,6 +105,7 @@ class TSDFParams(FuserParams):
     release_batch: int = 256
     release_share: float = 0.4
     release_copy_blocks: int = 4096
+    compact_voxels: bool = True
     device: str = "CPU:0"
     visibility_filter: bool = True
     support_tolerance: float = 0.35
@@ -259,9 +263,12 @@ class TSDFFuser:
 
     def _new_grid(self, capacity: int) -> Any:
         o3c = self._o3c
+        # Open3D integrates into float32 or uint16 weights and colours (its two kernels);
+        # uint16 takes 12 bytes per voxel instead of 20 for the same surfaces.
+        small = o3c.uint16 if self.params.compact_voxels else o3c.float32
         return self._o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
-            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_dtypes=(o3c.float32, small, small),
             attr_channels=((1), (1), (3)),
             voxel_size=self.voxel_size,
             block_resolution=int(self.params.block_resolution),
@@ -520,6 +527,8 @@ class TSDFFuser:
         return {
             "backend": "tsdf",
             "engine": f"open3d {self._o3d.__version__} VoxelBlockGrid",
+            "voxel_dtypes": "tsdf float32, weight and colour "
+                            + ("uint16" if self.params.compact_voxels else "float32"),
             "voxel_size": vs,
             "gsd_first_map": self.gsd_first,
             "sdf_trunc": vs * self.trunc_multiplier if vs else None,
