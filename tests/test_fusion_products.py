@@ -943,7 +943,7 @@ def test_runner_preview_hook(tmp_path: Path) -> None:
     fake = SimpleNamespace(
         config=SimpleNamespace(products=SimpleNamespace(preview_every=2, dsm_cell=0.0)),
         live_previews=False, stages={"fuser": fuser}, _depth_records=[], _previews_done=0, _maps_done=0,
-        _count_lock=threading.Lock(), _preview_lock=threading.Lock(),
+        _count_lock=threading.Lock(), _preview_lock=threading.Lock(), _preview_mosaic=None,
         _fuse_lock=threading.Lock(), _solver=None, out_dir=tmp_path,
         local_frame=LocalFrame(crs=None, origin=np.zeros(3), georeferenced=False, metric=True),
         log=lambda event, **kw: events.append(event), timer=SimpleNamespace(add=lambda *a, **k: None),

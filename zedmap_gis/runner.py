@@ -557,7 +557,7 @@ class Runner:
     def _write_previews(self) -> None:
         from .products.preview import PreviewMosaic, write_previews
 
-        if getattr(self, "_preview_mosaic", None) is None:
+        if self._preview_mosaic is None:
             self._preview_mosaic = PreviewMosaic()  # what earlier previews drew, kept for the next
 
         t = time.monotonic()

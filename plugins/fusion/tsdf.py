@@ -214,8 +214,7 @@ class TSDFFuser:
         self.release_distance: float | None = None  # metres; None = never
         self._grids: dict[tuple[Any, ...], _PinholeGrid] = {}
         out_dir = getattr(context, "out_dir", None)
-        self._spill_dir = Path(out_dir) / "work" / "fusion" if out_dir is not None else None
-        self._released = CloudChunks(self._spill_dir)
+        self._released = CloudChunks(Path(out_dir) / "work" / "fusion" if out_dir is not None else None)
         self._final: weakref.ref[CloudChunks] | None = None
         self._touched: dict[int, int] = {}  # packed block key -> index of the last map touching it
         self._released_points = 0

@@ -34,8 +34,8 @@ class LazWriter:
         else:
             crs = None
             note = "zedmap_gis: local frame, not georeferenced" + ("" if frame.metric else ", arbitrary scale")
-        bounds = cloud.bounds if isinstance(cloud, CloudChunks) else (cloud.points.min(axis=0), None)
-        mins = frame.to_crs(bounds[0][None])[0]
+        lo = cloud.bounds[0] if isinstance(cloud, CloudChunks) else cloud.points.min(axis=0)
+        mins = frame.to_crs(lo[None])[0]
         chunks = ((frame.to_crs(c.points), c.colors) for c in cloud_chunks(cloud))
         return [write_laz_chunks(Path(out_dir) / "points.laz", chunks, mins, crs=crs, note=note)]
 

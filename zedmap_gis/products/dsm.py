@@ -106,14 +106,6 @@ class IsolatedPoints:
         return np.array([self._lo[ok].min(axis=0), self._hi[ok].max(axis=0)])
 
 
-def drop_isolated(points_crs: np.ndarray, bin_m: float, min_points: int = 5) -> np.ndarray:
-    """Mask (N,) of points kept: those in ``bin_m`` x ``bin_m`` bins holding >= ``min_points``
-    (:class:`IsolatedPoints` on one chunk)."""
-    finder = IsolatedPoints(bin_m, min_points)
-    finder.add(points_crs)
-    return finder.keep(points_crs)
-
-
 class MaxRaster:
     """Maximum height and point count per cell of ``grid``, accumulated over chunks of CRS points."""
 
@@ -122,17 +114,13 @@ class MaxRaster:
         self._H = np.full(grid.rows * grid.cols, -np.inf)
         self._count = np.zeros(grid.rows * grid.cols, np.int64)
 
-    def cells(self, points_crs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Flat cell index of the points inside the grid, and which points those are (mask)."""
-        row, col, inside = self.grid.index(points_crs)
-        return (row * self.grid.cols + col)[inside], inside
-
     def add(self, points_crs: np.ndarray) -> None:
         """Add CRS points (N, 3) metres; points outside the grid are ignored."""
         pts = np.asarray(points_crs, dtype=np.float64)
         if len(pts) == 0:
             return
-        flat, inside = self.cells(pts)
+        row, col, inside = self.grid.index(pts)
+        flat = (row * self.grid.cols + col)[inside]
         np.maximum.at(self._H, flat, pts[inside, 2])
         self._count += np.bincount(flat, minlength=self._H.size)
 
