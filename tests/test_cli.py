@@ -160,7 +160,7 @@ def test_demo_maps_the_simulated_flight_and_reports_its_accuracy(tmp_path: Path)
     assert acc["poses"]["relative_rmse_m"] < 0.1  # metres after a similarity, 60 m up
     assert acc["dsm_shape_vs_truth"]["aligned"]["nmad"] < 3 * acc["gsd_m"]
     floor = acc["dsm_shape_floor"]["aligned"]  # a flawless DSM on the same grid
-    assert floor["nmad"] < 0.1 * acc["gsd_m"] and 0 < floor["rmse"] < acc["dsm_shape_vs_truth"]["aligned"]["rmse"]
+    assert floor["nmad"] < 0.1 * acc["gsd_m"] and floor["rmse"] < 0.5 * acc["dsm_shape_vs_truth"]["aligned"]["rmse"]
     seen = acc["dsm_completeness_of_seen"]
     assert seen["frames"] >= 1 and seen["seen_cells"] > 1000
     assert seen["completeness_of_seen"] > 0.8

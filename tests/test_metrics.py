@@ -244,12 +244,65 @@ def test_perfect_dsm_is_the_floor_of_the_comparison():
     # The roof appears at most one coarse cell larger than it is (max rule), never smaller.
     roof = (hp == 10.0).sum() * coarse**2
     assert 7.0 * 10.0 <= roof <= (7.0 + 2 * coarse) * (10.0 + 2 * coarse)
+    # On the estimate's cells (the reference aggregated there by the same rule) a flawless
+    # DSM scores exactly zero; at the fine reference's own cells, the bilinear sampling of
+    # the coarse cells across the walls leaves an error on the edge cells only.
     c = compare_dsm(p, ref, align="none")
-    a = c["aligned"]
+    assert c["cells"] == "estimate" and c["reference_aggregated"]
+    assert c["aligned"]["rmse"] == 0.0 and c["completeness"] > 0.999  # the 3 x 3 corner cells
+    a = compare_dsm(p, ref, align="none", aggregate_reference=False)["aligned"]
     assert a["nmad"] < 1e-6 and a["median"] == 0.0
-    assert 0.5 < a["rmse"] < 5.0  # edge cells only: bilinear sampling across the walls
+    assert 0.5 < a["rmse"] < 5.0
     with pytest.raises(ZedmapError, match="share a CRS"):
         perfect_dsm(ref, Raster(like.data, like.transform, "EPSG:4326", -9999.0))
+
+
+def _blocks_scene(fine: float, n: int, seed: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gently sloping ground (3 cm per 10 m) with 25 flat-roofed blocks of random size,
+    height and orientation: cell centres (x, y) metres and heights (n x n)."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.mgrid[0:n, 0:n] + 0.5
+    x, y = cols * fine, (n - rows) * fine
+    z = 100.0 + 0.003 * x - 0.002 * y
+    for _ in range(25):
+        cx, cy = rng.uniform(5, n * fine - 5, 2)
+        a = rng.uniform(0, math.pi)
+        hw, hh = rng.uniform(1.5, 5.0, 2)
+        u = (x - cx) * math.cos(a) + (y - cy) * math.sin(a)
+        v = -(x - cx) * math.sin(a) + (y - cy) * math.cos(a)
+        z = np.where((np.abs(u) < hw) & (np.abs(v) < hh), np.maximum(z, 100.0 + rng.uniform(3, 12)), z)
+    return x, y, z
+
+
+def test_similarity_alignment_uses_the_height_steps_on_nearly_flat_ground():
+    """A flawless max-per-cell DSM of a flat block, georeferenced with a rotation and a
+    shift: on flat ground the heights barely constrain the horizontal alignment, the walls
+    do. The alignment must be recovered to a fraction of a cell, and the aligned DSM then
+    scores (almost) zero on its own cells."""
+    from zedmap_gis.products.dsm import rasterize_max
+    from zedmap_gis.products.grid import Grid
+
+    fine, n, coarse = 0.05, 1200, 0.2
+    x, y, z = _blocks_scene(fine, n)
+    ref = raster(z, cell=fine)
+    X, Y = x + 500000.0, y + 5000000.0
+    cx, cy = X.mean(), Y.mean()
+    a, shift = math.radians(1.3), (0.61, -0.87, 0.4)
+    xe = cx + math.cos(a) * (X - cx) - math.sin(a) * (Y - cy) + shift[0]
+    ye = cy + math.sin(a) * (X - cx) + math.cos(a) * (Y - cy) + shift[1]
+    grid = Grid(x0=500000.0 + 0.37 * coarse, y1=5000000.0 + n * fine - 0.21 * coarse, cell=coarse,
+                rows=int(n * fine / coarse) - 2, cols=int(n * fine / coarse) - 2)
+    H, _ = rasterize_max(np.column_stack([xe.ravel(), ye.ravel(), z.ravel() + shift[2]]), grid)
+    est = Raster(np.where(np.isfinite(H), H, -9999.0)[None].astype(np.float32), grid.transform, CRS, -9999.0)
+    diff: list[Raster] = []
+    res = compare_dsm(est, ref, align="rigid", difference=diff)
+    assert res["cells"] == "estimate"
+    assert res["search"]["rotation_deg"] == pytest.approx(1.3, abs=0.02)
+    assert res["offset"]["dz"] == pytest.approx(0.4, abs=0.01)
+    # Walls a cell off would leave errors of several metres on a few per cent of the cells.
+    assert res["aligned"]["rmse"] < 0.5
+    assert res["aligned"]["abs_p95"] < 0.05
+    assert np.nanmedian(np.abs(diff[0].data[0])) < 1e-3
 
 
 # --------------------------------------------------------------------------

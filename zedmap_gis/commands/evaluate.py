@@ -238,8 +238,9 @@ def evaluate(args: argparse.Namespace, progress: Progress | None = None) -> dict
 
 def _floor(dsm: Any, ref: Any, args: argparse.Namespace, area: Any) -> dict[str, Any]:
     """The same comparison for a flawless DSM on the estimate's grid and cells
-    (:func:`~zedmap_gis.metrics.dsm.perfect_dsm`): the error left by cells that
-    straddle height steps, which no reconstruction on this grid avoids."""
+    (:func:`~zedmap_gis.metrics.dsm.perfect_dsm`): the error the comparison itself
+    leaves. Zero when the reference is finer and aggregated onto the estimate's
+    lattice; otherwise the cells that straddle height steps, interpolated across them."""
     from ..metrics import compare_dsm, perfect_dsm
 
     try:
@@ -277,7 +278,8 @@ def format_table(res: dict[str, Any]) -> str:
     r = res.get("reference")
     if r:
         o = r["offset"]
-        lines.append(f"reference DSM {r['path']} (align {r['align']}, {r['resampling']})")
+        lines.append(f"reference DSM {r['path']} (align {r['align']}, {r['resampling']}, "
+                     f"on the {r.get('cells', 'reference')}'s cells)")
         lines.append(f"  {'offset est - ref':<28} {'':>14}  dx {_f(o['dx'])} m, dy {_f(o['dy'])} m, "
                      f"dz {_f(o['dz'])} m")
         for key, title in (("raw", "before alignment"), ("aligned", "after alignment")):
@@ -288,7 +290,7 @@ def format_table(res: dict[str, Any]) -> str:
         fl = r.get("floor", {})
         if fl.get("status") == "ok":
             lines.append(f"  {'a flawless DSM on this grid':<28} {_f(fl['aligned']['rmse'], 3, ' m'):>14}  "
-                         f"NMAD {_f(fl['aligned']['nmad'])} m (cells across height steps)")
+                         f"NMAD {_f(fl['aligned']['nmad'])} m (what the comparison itself adds)")
         lines.append(f"  {'completeness':<28} {_f(100 * r['completeness'], 2, ' %'):>14}  "
                      f"{r['n_both_in_area']} of {r['n_reference_in_area']} reference cells in the area")
         if r.get("search", {}).get("at_limit"):

@@ -20,13 +20,21 @@ Paper metrics on one DSM (:func:`dsm_quality`):
   window enters only when it holds at least ``min_valid`` valid cells
   (default: more than half of the window).
 
-Reference comparison (:func:`compare_dsm`): the estimate is sampled at the
-reference's cell centres (bilinear or nearest, in the reference CRS), the
-height difference is ``d = estimate - reference`` on cells valid in both.
+Reference comparison (:func:`compare_dsm`): a reference finer than the
+estimate is first aggregated onto the estimate's lattice with the DSM's own
+max-per-cell rule. The alignment is searched with the estimate sampled at
+the reference's cell centres (bilinear or nearest, in the reference CRS);
+the statistics are then taken on the estimate's own cells, the fine
+reference moved by the alignment and aggregated there (no interpolation
+across height steps: a flawless DSM scores zero), or, for a reference that
+is not finer, at the reference's cells. The height difference is
+``d = estimate - reference`` on cells valid in both.
 Alignment ``none`` reports ``d`` as is, ``vertical`` removes the median of
 ``d`` (the estimate's vertical offset, reported), ``xyz`` also searches the
 horizontal displacement of the estimate (coarse to fine, minimising the
-median absolute deviation of ``d``), ``rigid`` then also a rotation (yaw
+median absolute deviation of ``d``, then refined over every cell, height
+steps included, under a soft L1 loss: the flat cells alone say little about
+a horizontal misfit), ``rigid`` then also a rotation (yaw
 about the vertical and two small tilts) and ``similarity`` a scale as well:
 the shape of a GNSS-georeferenced surface is then compared with the
 reference without the georeferencing error (which GNSS noise bounds, and
@@ -52,6 +60,8 @@ from ..model import Raster
 NMAD_FACTOR = 1.4826
 ALIGN_MODES = ("none", "vertical", "xyz", "rigid", "similarity")
 AREA_MODES = ("hull", "extent")
+# Scale of the soft L1 loss (in cells) of the alignment's last refinement over every cell.
+EDGE_LOSS_CELLS = 4.0
 
 
 # --------------------------------------------------------------------------
@@ -492,6 +502,31 @@ def _refine_shift(
     return dx, dy, it
 
 
+def _refine_shift_all_cells(
+    sampler: _Sampler, x: np.ndarray, y: np.ndarray, zr: np.ndarray, dx: float, dy: float, cell: float,
+) -> tuple[float, float, int]:
+    """The shift refined over every cell, height steps included (soft L1 loss of
+    :data:`EDGE_LOSS_CELLS` cells on ``est(x + dx, y + dy) - ref - dz``; metres)."""
+    from scipy.optimize import least_squares
+
+    stride = max(1, len(x) // 20_000)
+    xs, ys, zs = x[::stride], y[::stride], zr[::stride]
+    d0 = sampler(xs, ys, dx, dy) - zs
+    ok = np.isfinite(d0)
+    if ok.sum() < 100:
+        return dx, dy, 0
+    xs, ys, zs = xs[ok], ys[ok], zs[ok]
+
+    def fun(q: np.ndarray) -> np.ndarray:
+        r = sampler(xs, ys, q[0], q[1]) - zs - q[2]
+        return np.where(np.isfinite(r), r, 0.0)
+
+    q0 = np.array([dx, dy, float(np.median(d0[ok]))])
+    sol = least_squares(fun, q0, loss="soft_l1", f_scale=EDGE_LOSS_CELLS * cell, method="trf",
+                        diff_step=(cell / 4) / np.maximum(np.abs(q0), 1.0), max_nfev=100)
+    return float(sol.x[0]), float(sol.x[1]), int(sol.nfev)
+
+
 class _Similarity2p5:
     """Maps reference cells into the estimate: rotation about z (+ tilts, scale, shift).
 
@@ -504,21 +539,28 @@ class _Similarity2p5:
     def __init__(self, cx: float, cy: float, zc: float) -> None:
         self.cx, self.cy, self.zc = cx, cy, zc
 
-    def residual(self, sampler: _Sampler, p: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
-        dx, dy, dz, a, tx, ty, ls = p
+    def moved(self, p: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Reference points (x, y, z) where, and how high, the estimate expects them
+        (without the vertical shift ``dz``, which the comparison removes as a median)."""
+        a, tx, ty, ls = p[3], p[4], p[5], p[6]
         s = math.exp(ls)
         u, v = x - self.cx, y - self.cy
-        xe = self.cx + s * (math.cos(a) * u - math.sin(a) * v) + dx
-        ye = self.cy + s * (math.sin(a) * u + math.cos(a) * v) + dy
-        pred = self.zc + s * (z - self.zc) + dz + tx * u + ty * v
-        return sampler(xe, ye) - pred
+        xe = self.cx + s * (math.cos(a) * u - math.sin(a) * v) + p[0]
+        ye = self.cy + s * (math.sin(a) * u + math.cos(a) * v) + p[1]
+        return xe, ye, self.zc + s * (z - self.zc) + tx * u + ty * v
+
+    def residual(self, sampler: _Sampler, p: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        xe, ye, pred = self.moved(p, x, y, z)
+        return sampler(xe, ye) - (pred + p[2])
 
 
 def _fit_similarity(
     sampler: _Sampler, x: np.ndarray, y: np.ndarray, z: np.ndarray, dx: float, dy: float, dz: float,
-    with_scale: bool, cell: float,
+    with_scale: bool, cell: float, samples: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, _Similarity2p5, int]:
-    """Robust fit of the rotation/tilt/scale/shift that maps the reference onto the estimate."""
+    """Robust fit of the rotation/tilt/scale/shift that maps the reference onto the estimate
+    (reference cells ``x, y, z``; with ``samples``, a last refinement over every one of
+    them, height steps included)."""
     from scipy.optimize import least_squares
 
     model = _Similarity2p5(float(np.mean(x)), float(np.mean(y)), float(np.median(z)))
@@ -582,13 +624,54 @@ def _fit_similarity(
                             / np.maximum(np.abs(p[free]), 1.0), max_nfev=200)
         n_fev += int(sol.nfev)
         p[free] = sol.x
+    # Last, every cell (edges included) under a soft L1 loss: the trimmed fit above keeps
+    # the flat cells, where a horizontal misfit costs little height, and leaves out the
+    # height steps, where it costs most (on a nearly flat block it can miss by a cell).
+    xs, ys, zs = samples if samples is not None else (x[:0], y[:0], z[:0])
+    stride = max(1, len(xs) // 20_000)
+    xs, ys, zs = xs[::stride], ys[::stride], zs[::stride]
+    ok = np.isfinite(model.residual(sampler, p, xs, ys, zs))
+    if samples is not None and ok.sum() >= 100:
+        xs, ys, zs = xs[ok], ys[ok], zs[ok]
+
+        def fun_all(q: np.ndarray) -> np.ndarray:
+            full = p.copy()
+            full[free] = q
+            r = model.residual(sampler, full, xs, ys, zs)
+            return np.where(np.isfinite(r), r, 0.0)
+
+        sol = least_squares(fun_all, p[free], loss="soft_l1", f_scale=EDGE_LOSS_CELLS * cell, method="trf",
+                            diff_step=np.array([cell / 4, cell / 4, cell / 4, 1e-4, 1e-5, 1e-5, 1e-5][: len(free)])
+                            / np.maximum(np.abs(p[free]), 1.0), max_nfev=200)
+        n_fev += int(sol.nfev)
+        p[free] = sol.x
     return p, model, n_fev
 
 
-def aggregate_max(reference: Raster, cell: float) -> Raster:
+def aggregate_max(reference: Raster, cell: float, like: Raster | None = None) -> Raster:
     """The reference on a coarser grid of ``cell`` metres: each cell the *highest*
     reference height inside it (the DSM's own max-per-cell rule), nodata where
-    the reference has none. Same origin, same CRS."""
+    the reference has none. Same CRS; same origin, or, with a north-up ``like``
+    raster of ``cell`` metres, cells on ``like``'s lattice (the reference's cell
+    centres rasterised as surface samples, so that a flawless DSM on ``like``'s
+    grid equals the aggregated reference cell for cell)."""
+    lt = like.transform if like is not None else None
+    if lt is not None and lt.b == 0 and lt.d == 0 and lt.e == -lt.a and abs(lt.a - cell) < 1e-9:
+        from affine import Affine
+
+        t = reference.transform
+        rows, cols = reference.data.shape[-2:]
+        xs = sorted([t.c, t.c + t.a * cols])
+        ys = sorted([t.f, t.f + t.e * rows])
+        x0 = lt.c + math.floor((xs[0] - lt.c) / cell) * cell
+        y1 = lt.f + math.ceil((ys[1] - lt.f) / cell) * cell
+        n_cols = int(math.ceil((xs[1] - x0) / cell - 1e-9))
+        n_rows = int(math.ceil((y1 - ys[0]) / cell - 1e-9))
+        dst_t = Affine(cell, 0.0, x0, 0.0, -cell, y1)
+        grid = _Grid(np.zeros((n_rows, n_cols)), np.zeros((n_rows, n_cols), bool), dst_t, reference.crs)
+        z = _reference_on_grid(reference, grid, None, 512)
+        return Raster(np.where(np.isfinite(z), z, -9999.0)[None].astype(np.float32), dst_t, reference.crs,
+                      -9999.0)
     from affine import Affine
     from rasterio.warp import Resampling, reproject
 
@@ -607,6 +690,50 @@ def aggregate_max(reference: Raster, cell: float) -> Raster:
                   -9999.0)
 
 
+def _reference_on_grid(reference: Raster, est: _Grid, move: Any, chunk_rows: int) -> np.ndarray:
+    """A fine reference on the estimate's grid (same CRS, north-up): every valid
+    reference cell centre a surface sample (x, y, height; metres), moved by
+    ``move(x, y, z)`` (the alignment; ``None`` = as is), each estimate cell the
+    highest sample inside it, NaN without one. Row chunks bound the memory."""
+    ref = _Grid.of(reference)
+    t, rt = est.transform, reference.transform
+    rows, cols = est.z.shape
+    cell = t.a
+    out = np.full(rows * cols, -np.inf)
+    if move is None and rt.b == 0 and rt.d == 0 and rt.a > 0 and rt.e < 0:
+        # Unmoved, both north-up: the cells of the reference's columns and rows are
+        # monotonic, so the maximum is two reductions over runs of the same cell.
+        ci = np.floor((rt.c + rt.a * (np.arange(ref.z.shape[1]) + 0.5) - t.c) / cell).astype(np.int64)
+        ri = np.floor((t.f - (rt.f + rt.e * (np.arange(ref.z.shape[0]) + 0.5))) / cell).astype(np.int64)
+        kc = np.flatnonzero((ci >= 0) & (ci < cols))
+        kr = np.flatnonzero((ri >= 0) & (ri < rows))
+        if len(kc) and len(kr):
+            ci, ri = ci[kc], ri[kr]
+            cb = np.flatnonzero(np.r_[True, np.diff(ci) != 0])
+            rb = np.flatnonzero(np.r_[True, np.diff(ri) != 0])
+            z = np.where(ref.valid[kr[0]:kr[-1] + 1, kc[0]:kc[-1] + 1], ref.z[kr[0]:kr[-1] + 1, kc[0]:kc[-1] + 1],
+                         -np.inf)
+            zc = np.maximum.reduceat(z, cb, axis=1)
+            del z
+            zz = np.maximum.reduceat(zc, rb, axis=0)
+            out.reshape(rows, cols)[np.ix_(ri[rb], ci[cb])] = zz
+    else:
+        step = max(1, chunk_rows * 8)
+        for r0 in range(0, ref.z.shape[0], step):
+            rr, cc = np.nonzero(ref.valid[r0:r0 + step])
+            rr = rr + r0
+            x, y = ref.centres(rr, cc)
+            z = ref.z[rr, cc].astype(np.float64)
+            if move is not None:
+                x, y, z = move(x, y, z)
+            c = np.floor((x - t.c) / cell).astype(np.int64)
+            r = np.floor((t.f - y) / cell).astype(np.int64)
+            ok = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
+            np.maximum.at(out, r[ok] * cols + c[ok], z[ok])
+    out[~np.isfinite(out)] = np.nan
+    return out.reshape(rows, cols)
+
+
 def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True) -> Raster:
     """The reference as a flawless reconstruction would give it on ``like``'s grid.
 
@@ -616,24 +743,18 @@ def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True) -> Ras
     (and, with ``only_valid``, where ``like`` has no value, so that both cover
     the same cells). Compared with the reference by :func:`compare_dsm`, it
     gives the floor of that comparison: the error a perfect DSM on this grid
-    still shows, from cells that straddle a height step and are sampled on a
-    grid offset from the reference's. Same CRS as ``like`` (the reference must
-    share it).
+    still shows. It is zero when the reference is aggregated (it then lands on
+    ``like``'s lattice by the same rule); it is not when the estimate is
+    resampled at the cells of a reference on another lattice, where cells that
+    straddle a height step are interpolated across it. Same CRS as ``like``
+    (the reference must share it).
     """
-    from ..products.dsm import rasterize_max
-    from ..products.grid import Grid
-
     if not _same_crs(reference.crs, like.crs):
         raise ZedmapError("perfect_dsm: the reference and the grid must share a CRS")
     lt = like.transform
     if lt.b != 0 or lt.d != 0 or lt.e != -lt.a:
         raise ZedmapError("perfect_dsm: the grid must be north-up with square cells")
-    ref = _Grid.of(reference)
-    rr, cc = np.nonzero(ref.valid)
-    x, y = ref.centres(rr, cc)
-    rows, cols = like.data.shape[-2:]
-    grid = Grid(x0=lt.c, y1=lt.f, cell=lt.a, rows=rows, cols=cols)
-    out, _ = rasterize_max(np.column_stack([x, y, ref.z[rr, cc]]), grid)
+    out = _reference_on_grid(reference, _Grid.of(like), None, 512)
     if only_valid:
         out[~heights_of(like)[1]] = np.nan
     nodata = -9999.0
@@ -651,6 +772,7 @@ def compare_dsm(
     chunk_rows: int = 512,
     aggregate_reference: bool = True,
     difference: list[Raster] | None = None,
+    cells: str = "auto",
 ) -> dict[str, Any]:
     """Height difference ``estimate - reference`` on the reference grid (metres).
 
@@ -661,7 +783,16 @@ def compare_dsm(
     estimate's) is first aggregated to the estimate's cell size with the DSM's
     max-per-cell rule (:func:`aggregate_max`; ``aggregate_reference=False``
     compares at the reference's own cells, where every building edge of the
-    coarser estimate is spread over several reference cells). When a list is
+    coarser estimate is spread over several reference cells). ``cells``
+    says on which cells the statistics are taken: ``"auto"`` (default) on the
+    estimate's own cells whenever the reference was aggregated, else on the
+    reference's; ``"reference"`` always on the reference's. On the
+    estimate's cells the fine reference is moved by the alignment found and
+    rasterised onto the estimate's grid with the max-per-cell rule (its
+    cell centres as surface samples), so no cell is interpolated across a
+    height step and a flawless DSM scores zero; on the reference's cells the
+    estimate is resampled (``resampling``) at the reference's cell centres.
+    The alignment itself is always searched on the reference's cells. When a list is
     given as ``difference``, the aligned height difference (estimate minus
     reference, metres, NaN where not both) on the comparison grid is appended
     to it as a :class:`Raster`.
@@ -678,9 +809,12 @@ def compare_dsm(
         raise ZedmapError(f"alignment must be one of {', '.join(ALIGN_MODES)}, not {align!r}")
     est = _Grid.of(estimate)
     ref = _Grid.of(reference)
+    if cells not in ("auto", "reference"):
+        raise ZedmapError(f"cells must be auto or reference, not {cells!r}")
     aggregated = False
+    fine = reference
     if aggregate_reference and _same_crs(estimate.crs, reference.crs) and ref.cell < est.cell / 1.5:
-        reference = aggregate_max(reference, est.cell)
+        reference = aggregate_max(reference, est.cell, like=estimate)
         ref = _Grid.of(reference)
         aggregated = True
     if not est.valid.any():
@@ -732,6 +866,8 @@ def compare_dsm(
     d_raw = zest[both] - ref.z[both]
 
     dx = dy = 0.0
+    sim: _Similarity2p5 | None = None
+    p_sim = np.zeros(7)
     search: dict[str, Any] = {}
     if align in ("xyz", "rigid", "similarity"):
         ri, ci = np.nonzero(ref.valid & in_area)
@@ -741,20 +877,26 @@ def compare_dsm(
         ri, ci = ri[::stride], ci[::stride]
         x, y = ref.centres(ri, ci)
         cell = max(est.cell, ref.cell)
+        # The last refinement over every cell, height steps included, compares cells of the
+        # same lattice: only for a reference aggregated onto the estimate's (elsewhere the
+        # interpolation across a step shifts it by a phase that all edges of a block share).
+        edge_samples = (x, y, ref.z[ri, ci]) if aggregated else None
         dx, dy, n_eval = _search_shift(sampler, x, y, ref.z[ri, ci], float(max_shift), cell)
         gx, gy = dx, dy
         dx, dy, n_gn = _refine_shift(sampler, x, y, ref.z[ri, ci], dx, dy, cell)
         if _mad_cost(sampler, x, y, ref.z[ri, ci], dx, dy) > _mad_cost(sampler, x, y, ref.z[ri, ci], gx, gy):
             dx, dy = gx, gy  # the refinement did not help (flat or noisy surface)
+        if align == "xyz" and edge_samples is not None:
+            dx, dy, n_all = _refine_shift_all_cells(sampler, *edge_samples, dx, dy, cell)
+            n_gn += n_all
         search = {"max_shift": float(max_shift), "cells_used": int(len(ri)), "grid_evaluations": n_eval,
                   "refine_iterations": n_gn,
                   "at_limit": bool(math.hypot(dx, dy) > max_shift - cell)}
-        sim = None
         if align in ("rigid", "similarity"):
             d0 = sampler(x, y, dx, dy) - ref.z[ri, ci]
             dz0 = float(np.nanmedian(d0))
             p_sim, sim, n_fev = _fit_similarity(sampler, x, y, ref.z[ri, ci], dx, dy, dz0,
-                                                align == "similarity", cell)
+                                                align == "similarity", cell, samples=edge_samples)
             search.update(rotation_deg=math.degrees(p_sim[3]), tilt_x=float(p_sim[4]), tilt_y=float(p_sim[5]),
                           scale=math.exp(p_sim[6]), fit_evaluations=n_fev)
             dx, dy = float(p_sim[0]), float(p_sim[1])
@@ -773,11 +915,37 @@ def compare_dsm(
     else:
         d_grid = np.where(both, zest - ref.z, np.nan)
         d_shift = d_raw
+    grid_t, grid_crs = reference.transform, reference.crs
+    et = estimate.transform
+    on_estimate = cells == "auto" and aggregated and et.b == 0 and et.d == 0 and et.e == -et.a
+    if on_estimate:
+        # The statistics on the estimate's own cells: the fine reference, moved by the
+        # alignment found, rasterised there with the max-per-cell rule (no interpolation).
+        sim_p = p_sim
+
+        def move(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            if sim is not None:
+                return sim.moved(sim_p, x, y, z)
+            return x + dx, y + dy, z
+
+        zr_raw = _reference_on_grid(fine, est, None, chunk_rows)
+        zr = zr_raw if align in ("none", "vertical") else _reference_on_grid(fine, est, move, chunk_rows)
+        in_area = polygon_mask(poly, est.transform, est.z.shape)
+        raw_both = est.valid & np.isfinite(zr_raw)
+        d_raw = est.z[raw_both] - zr_raw[raw_both]
+        ref_valid = np.isfinite(zr)
+        both_s = est.valid & ref_valid
+        if not both_s.any():
+            raise ZedmapError("the estimated and reference DSMs do not overlap")
+        d_grid = np.where(both_s, est.z - np.where(ref_valid, zr, 0.0), np.nan)
+        d_shift = d_grid[both_s]
+        n_ref_area = int((ref_valid & in_area).sum())
+        n_both_area = int((both_s & in_area).sum())
+        grid_t, grid_crs = estimate.transform, estimate.crs
     dz = float(np.median(d_shift)) if align != "none" else 0.0
     d_aligned = d_shift - dz
     if difference is not None:
-        difference.append(Raster((d_grid - dz).astype(np.float32)[None], reference.transform, reference.crs,
-                                 float("nan")))
+        difference.append(Raster((d_grid - dz).astype(np.float32)[None], grid_t, grid_crs, float("nan")))
     out: dict[str, Any] = {
         "align": align,
         "resampling": resampling,
@@ -792,6 +960,7 @@ def compare_dsm(
         "reference_cell": ref.cell,
         "estimate_cell": est.cell,
         "reference_aggregated": aggregated,
+        "cells": "estimate" if on_estimate else "reference",
         "area": "convex hull of the estimate's valid cells" if isinstance(area, str) and area == "hull"
         else ("estimate's raster extent" if isinstance(area, str) else "given polygon"),
     }
