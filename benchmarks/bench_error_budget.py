@@ -1,0 +1,213 @@
+"""Error budget of the DSM on a simulated flight: how much of it the depth maps cause.
+
+The same flight is mapped three times with the default pipeline; only the
+depth maps differ (the bundle adjustment, the georeferencing, the fusion and
+the products are the same code on the same frames):
+
+* ``stereo``: the default depth backend, as a user runs it;
+* ``oracle-on-stereo-pixels``: the simulator's true depth, but only on the
+  pixels where stereo gave a depth (the stereo's holes kept);
+* ``oracle``: the simulator's true depth on every pixel that sees the scene.
+
+The true depth maps are z-depth in metres of the simulated world; they are
+brought into the run's model frame (metric up to the GNSS-derived scale) by
+the median ratio of the stereo depth to the true depth on the pixels both
+have. Each DSM is compared with the true DSM after a similarity alignment
+(:func:`zedmap_gis.metrics.compare_dsm`, on the DSM's own cells), and the
+height errors are split by the distance of the cell to the nearest height
+step of the truth (cells on a step, the next cell, farther). What the
+``oracle`` run still shows is what fusion and products cost; the gap to
+``stereo`` is the depth maps'.
+
+Prints a table and writes ``benchmarks/results/error_budget.json``::
+
+    python benchmarks/bench_error_budget.py                  # the demo flight, 12 frames
+    python benchmarks/bench_error_budget.py --frames 6 --strips 1 --width 480   # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "benchmarks" / "results" / "error_budget.json"
+VARIANTS = ("stereo", "oracle-on-stereo-pixels", "oracle")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--frames", type=int, default=12, help="simulated frames (the demo's 12)")
+    p.add_argument("--strips", type=int, default=2, help="simulated strips")
+    p.add_argument("--width", type=int, default=1024, help="simulated frame width, pixels")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--step", type=float, default=0.5, help="height step of the truth between cells, metres")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON result file")
+    p.add_argument("--keep", type=Path, default=None, help="keep the flight and the runs here")
+    return p.parse_args(argv)
+
+
+def oracle_plugin(truth_depths: list[Path], on_stereo_pixels: bool) -> object:
+    """A plugin object registering the ``oracle`` depth backend: the stereo backend's
+    depth map with its values replaced by the simulator's (``truth_depths[i]`` for the
+    run's frame ``i``)."""
+    from zedmap_plugins.depth.stereo.backend import StereoDepth
+    from zedmap_plugins.depth.stereo.params import StereoParams
+
+    from zedmap_gis.hookspecs import hookimpl
+    from zedmap_gis.stages import Implementation
+
+    class OracleDepth(StereoDepth):
+        def predict(self, request: Any) -> Any:
+            dm = super().predict(request)
+            true = np.load(truth_depths[dm.frame]).astype(np.float32)
+            if true.shape != dm.depth.shape:
+                raise ValueError(f"true depth {truth_depths[dm.frame]} is {true.shape}, the depth map "
+                                 f"{dm.depth.shape}: simulate at the processing width")
+            both = np.isfinite(dm.depth) & np.isfinite(true) & (true > 0)
+            scale = np.float32(np.median(dm.depth[both] / true[both])) if both.any() else np.float32(1.0)
+            keep = np.isfinite(dm.depth) if on_stereo_pixels else np.isfinite(true)
+            dm.depth = np.where(keep, true * scale, np.nan).astype(np.float32)
+            dm.confidence = np.where(np.isfinite(dm.depth), np.maximum(dm.confidence, 1.0), 0.0).astype(np.float32)
+            dm.backend = "oracle"
+            return dm
+
+    class Plugin:
+        @hookimpl
+        def zedmap_gis_depth_models(self) -> list[Implementation]:
+            return [Implementation(name="oracle", stage="depth_model", factory=OracleDepth, params=StereoParams,
+                                   summary="the simulator's true depth (benchmark only)")]
+
+    return Plugin()
+
+
+def step_distance(truth_on_grid: np.ndarray, step: float) -> np.ndarray:
+    """Distance in cells from each cell to the nearest cell on a height step of the truth
+    (a neighbour more than ``step`` metres higher or lower)."""
+    from scipy import ndimage
+
+    z = truth_on_grid
+    on = np.zeros(z.shape, bool)
+    with np.errstate(invalid="ignore"):
+        gx = np.abs(np.diff(z, axis=1)) > step
+        gy = np.abs(np.diff(z, axis=0)) > step
+    on[:, :-1] |= gx
+    on[:, 1:] |= gx
+    on[:-1] |= gy
+    on[1:] |= gy
+    return ndimage.distance_transform_edt(~on)
+
+
+def assess(dsm_path: Path, truth_dsm: Path, step: float) -> dict[str, Any]:
+    """Shape error of one DSM against the truth, split by distance to the truth's height steps."""
+    from zedmap_gis.io import read_raster
+    from zedmap_gis.metrics import compare_dsm
+    from zedmap_gis.metrics.dsm import heights_of
+
+    est, ref = read_raster(dsm_path), read_raster(truth_dsm)
+    diff: list[Any] = []
+    res = compare_dsm(est, ref, align="similarity", difference=diff)
+    d = diff[0].data[0].astype(np.float64)
+    # The truth as the alignment moved it, on the DSM's cells (where both have a height).
+    z_est, valid = heights_of(est)
+    zz = np.where(valid, z_est, np.nan) - d
+    dist = step_distance(zz, step)
+    ok = np.isfinite(d)
+    sse = float(np.sum(d[ok] ** 2))
+    bands = []
+    for lo, hi, name in ((0.0, 0.5, "on a step"), (0.5, 1.5, "next cell"), (1.5, np.inf, "farther")):
+        m = ok & (dist >= lo) & (dist < hi)
+        e = d[m]
+        bands.append({
+            "band": name, "cells": int(m.sum()), "share_of_cells": float(m.sum() / max(ok.sum(), 1)),
+            "rmse_m": float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan"),
+            "share_of_squared_error": float(np.sum(e ** 2) / sse) if sse > 0 else 0.0,
+            "too_high_0.5m": float(np.mean(e > 0.5)) if e.size else float("nan"),
+            "too_low_0.5m": float(np.mean(e < -0.5)) if e.size else float("nan"),
+        })
+    a = res["aligned"]
+    return {"rmse_m": a["rmse"], "nmad_m": a["nmad"], "abs_p95_m": a["abs_p95"],
+            "completeness": res["completeness"], "rotation_deg": res["search"]["rotation_deg"],
+            "scale": res["search"]["scale"], "by_step_distance": bands}
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from zedmap_gis.config import load_config
+    from zedmap_gis.plugins import load_registry
+    from zedmap_gis.runner import Runner
+    from zedmap_gis.simulate import SimParams, simulate
+
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="zedmap_budget_"))
+    params = SimParams(frames=args.frames, strips=args.strips, width=args.width,
+                       height=int(round(args.width * 0.75)), seed=args.seed)
+    sim = simulate(work / "flight", params)
+    images = sorted(sim.images)
+    truth_depths = [work / "flight" / "truth" / "depth" / (Path(p).stem + ".npy") for p in images]
+    results: dict[str, Any] = {}
+    for variant in VARIANTS:
+        extra = [] if variant == "stereo" else [oracle_plugin(truth_depths, variant != "oracle")]
+        registry = load_registry(extra_plugins=extra)
+        over: dict[str, Any] = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv),
+                                          "camera": str(sim.camera_json)},
+                                "depth_model": {"name": "stereo" if variant == "stereo" else "oracle",
+                                                "width": args.width}}
+        cfg = load_config(registry, None, over)
+        t0 = time.perf_counter()
+        summary = Runner(cfg, registry, work / variant).run(images, total=len(images))
+        seconds = time.perf_counter() - t0
+        res = assess(work / variant / "dsm.tif", sim.dsm, args.step)
+        res["seconds"] = seconds
+        res["depth_maps"] = len(summary.depth_maps)
+        results[variant] = res
+        print(f"  {variant}: shape RMSE {res['rmse_m']:.3f} m ({seconds:.1f} s)", file=sys.stderr)
+    return {
+        "benchmark": "error_budget",
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"platform": platform.platform(), "python": platform.python_version()},
+        "flight": {"frames": args.frames, "strips": args.strips, "width": args.width, "seed": args.seed,
+                   "gsd_m": sim.gsd},
+        "step_m": args.step,
+        "variants": results,
+    }
+
+
+def table(out: dict[str, Any]) -> str:
+    gsd = out["flight"]["gsd_m"]
+    lines = [f"DSM error budget, simulated flight of {out['flight']['frames']} frames "
+             f"({out['flight']['strips']} strips, {out['flight']['width']} px, GSD {gsd * 100:.1f} cm); "
+             "shape error after a similarity, on the DSM's cells", "",
+             "| depth maps | shape RMSE m | NMAD m | 95 % within m | completeness | RMSE on a step / next cell / "
+             "farther m | share of squared error on a step / next / farther |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in out["variants"].items():
+        b = r["by_step_distance"]
+        lines.append(f"| {name} | {r['rmse_m']:.3f} | {r['nmad_m']:.3f} | {r['abs_p95_m']:.3f} | "
+                     f"{r['completeness'] * 100:.1f} % | "
+                     + " / ".join(f"{x['rmse_m']:.2f}" for x in b) + " | "
+                     + " / ".join(f"{x['share_of_squared_error'] * 100:.0f} %" for x in b) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    out = run(args)
+    print(table(out))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(out, indent=2))
+    tmp.replace(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
