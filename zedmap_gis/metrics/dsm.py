@@ -62,6 +62,8 @@ ALIGN_MODES = ("none", "vertical", "xyz", "rigid", "similarity")
 AREA_MODES = ("hull", "extent")
 # Scale of the soft L1 loss (in cells) of the alignment's last refinement over every cell.
 EDGE_LOSS_CELLS = 4.0
+# Gaussian smoothings (cells) of both surfaces for the first passes of that refinement.
+SMOOTH_CELLS = (4.0, 2.0, 1.0)
 
 
 # --------------------------------------------------------------------------
@@ -554,13 +556,23 @@ class _Similarity2p5:
         return sampler(xe, ye) - (pred + p[2])
 
 
+def _blurred(grid: _Grid, sigma_cells: float) -> _Grid:
+    """The grid smoothed by a Gaussian of ``sigma_cells`` (normalised over the valid cells)."""
+    w = ndimage.gaussian_filter(grid.valid.astype(np.float64), sigma_cells, mode="constant")
+    zs = ndimage.gaussian_filter(np.where(grid.valid, grid.z, 0.0), sigma_cells, mode="constant")
+    ok = w > 0.5
+    return _Grid(np.where(ok, zs / np.maximum(w, 1e-12), np.nan), ok, grid.transform, grid.crs)
+
+
 def _fit_similarity(
     sampler: _Sampler, x: np.ndarray, y: np.ndarray, z: np.ndarray, dx: float, dy: float, dz: float,
     with_scale: bool, cell: float, samples: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    reference: _Grid | None = None,
 ) -> tuple[np.ndarray, _Similarity2p5, int]:
     """Robust fit of the rotation/tilt/scale/shift that maps the reference onto the estimate
     (reference cells ``x, y, z``; with ``samples``, a last refinement over every one of
-    them, height steps included)."""
+    them, height steps included, first on both surfaces smoothed (the ``reference``
+    grid the samples come from), then on the surfaces themselves)."""
     from scipy.optimize import least_squares
 
     model = _Similarity2p5(float(np.mean(x)), float(np.mean(y)), float(np.median(z)))
@@ -630,14 +642,26 @@ def _fit_similarity(
     xs, ys, zs = samples if samples is not None else (x[:0], y[:0], z[:0])
     stride = max(1, len(xs) // 20_000)
     xs, ys, zs = xs[::stride], ys[::stride], zs[::stride]
-    ok = np.isfinite(model.residual(sampler, p, xs, ys, zs))
-    if samples is not None and ok.sum() >= 100:
-        xs, ys, zs = xs[ok], ys[ok], zs[ok]
+    # Smoothed first (the steps become slopes: a smooth cost a gradient method can follow
+    # over several cells), then sharp.
+    stages: list[tuple[_Sampler, np.ndarray]] = []
+    if reference is not None and samples is not None:
+        for sigma in SMOOTH_CELLS:
+            est_b = _blurred(sampler.est, sigma)
+            smp = _Sampler(est_b, est_b.crs, "bilinear")  # same CRS: the reference was aggregated
+            ref_b = _blurred(reference, sigma)
+            stages.append((smp, sample(ref_b.z, ref_b.valid, ref_b.transform, xs, ys)))
+    stages.append((sampler, zs))
+    for smp, zz in stages:
+        ok = np.isfinite(model.residual(smp, p, xs, ys, zz))
+        if samples is None or ok.sum() < 100:
+            continue
+        xo, yo, zo = xs[ok], ys[ok], zz[ok]
 
-        def fun_all(q: np.ndarray) -> np.ndarray:
+        def fun_all(q: np.ndarray, smp=smp, xo=xo, yo=yo, zo=zo) -> np.ndarray:
             full = p.copy()
             full[free] = q
-            r = model.residual(sampler, full, xs, ys, zs)
+            r = model.residual(smp, full, xo, yo, zo)
             return np.where(np.isfinite(r), r, 0.0)
 
         sol = least_squares(fun_all, p[free], loss="soft_l1", f_scale=EDGE_LOSS_CELLS * cell, method="trf",
@@ -896,7 +920,8 @@ def compare_dsm(
             d0 = sampler(x, y, dx, dy) - ref.z[ri, ci]
             dz0 = float(np.nanmedian(d0))
             p_sim, sim, n_fev = _fit_similarity(sampler, x, y, ref.z[ri, ci], dx, dy, dz0,
-                                                align == "similarity", cell, samples=edge_samples)
+                                                align == "similarity", cell, samples=edge_samples,
+                                                reference=ref if aggregated else None)
             search.update(rotation_deg=math.degrees(p_sim[3]), tilt_x=float(p_sim[4]), tilt_y=float(p_sim[5]),
                           scale=math.exp(p_sim[6]), fit_evaluations=n_fev)
             dx, dy = float(p_sim[0]), float(p_sim[1])
