@@ -7,7 +7,10 @@ the products are the same code on the same frames):
 * ``stereo``: the default depth backend, as a user runs it;
 * ``oracle-on-stereo-pixels``: the simulator's true depth, but only on the
   pixels where stereo gave a depth (the stereo's holes kept);
-* ``oracle``: the simulator's true depth on every pixel that sees the scene.
+* ``oracle``: the simulator's true depth on every pixel that sees the scene;
+* ``direct``: no pipeline at all, the reference point: the true depth maps of
+  the frames the pipeline fused, placed with the true poses and rasterised
+  with the max rule on the oracle DSM's grid, compared without alignment.
 
 The true depth maps are z-depth in metres of the simulated world; they are
 brought into the run's model frame (metric up to the GNSS-derived scale) by
@@ -41,7 +44,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "error_budget.json"
-VARIANTS = ("stereo", "oracle-on-stereo-pixels", "oracle")
+VARIANTS = ("stereo", "oracle-on-stereo-pixels", "oracle")  # then "direct", from the oracle's frames
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -50,6 +53,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--strips", type=int, default=2, help="simulated strips")
     p.add_argument("--width", type=int, default=1024, help="simulated frame width, pixels")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--dsm-cell", type=float, default=0.0, help="DSM cell, metres (0 = the default, about 2 GSD)")
     p.add_argument("--step", type=float, default=0.5, help="height step of the truth between cells, metres")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON result file")
     p.add_argument("--keep", type=Path, default=None, help="keep the flight and the runs here")
@@ -107,7 +111,7 @@ def step_distance(truth_on_grid: np.ndarray, step: float) -> np.ndarray:
     return ndimage.distance_transform_edt(~on)
 
 
-def assess(dsm_path: Path, truth_dsm: Path, step: float) -> dict[str, Any]:
+def assess(dsm_path: Path, truth_dsm: Path, step: float, align: str = "similarity") -> dict[str, Any]:
     """Shape error of one DSM against the truth, split by distance to the truth's height steps."""
     from zedmap_gis.io import read_raster
     from zedmap_gis.metrics import compare_dsm
@@ -115,7 +119,7 @@ def assess(dsm_path: Path, truth_dsm: Path, step: float) -> dict[str, Any]:
 
     est, ref = read_raster(dsm_path), read_raster(truth_dsm)
     diff: list[Any] = []
-    res = compare_dsm(est, ref, align="similarity", difference=diff)
+    res = compare_dsm(est, ref, align=align, difference=diff)
     d = diff[0].data[0].astype(np.float64)
     # The truth as the alignment moved it, on the DSM's cells (where both have a height).
     z_est, valid = heights_of(est)
@@ -136,8 +140,33 @@ def assess(dsm_path: Path, truth_dsm: Path, step: float) -> dict[str, Any]:
         })
     a = res["aligned"]
     return {"rmse_m": a["rmse"], "nmad_m": a["nmad"], "abs_p95_m": a["abs_p95"],
-            "completeness": res["completeness"], "rotation_deg": res["search"]["rotation_deg"],
-            "scale": res["search"]["scale"], "by_step_distance": bands}
+            "completeness": res["completeness"], "align": align,
+            "rotation_deg": res.get("search", {}).get("rotation_deg", 0.0),
+            "scale": res.get("search", {}).get("scale", 1.0), "by_step_distance": bands}
+
+
+def direct_dsm(sim: Any, frames: list[str], truth_depths: dict[str, Path], like: Path, out: Path) -> Path:
+    """The DSM of the true depth maps of ``frames`` with the true poses (max rule, CRS
+    heights, metres) on the grid of the DSM ``like``, written to ``out``."""
+    from zedmap_gis.io import read_raster, write_cog
+    from zedmap_gis.model import Raster
+    from zedmap_gis.products.dsm import MaxRaster
+    from zedmap_gis.products.grid import Grid
+    from zedmap_gis.products.visibility import pixel_ray_grid
+
+    ref = read_raster(like)
+    t = ref.transform
+    rows, cols = ref.data.shape[-2:]
+    acc = MaxRaster(Grid(x0=t.c, y1=t.f, cell=t.a, rows=rows, cols=cols))
+    for name in frames:
+        depth = np.load(truth_depths[name]).astype(np.float64)
+        cam = sim.camera if sim.camera.width == depth.shape[1] else sim.camera.scaled(depth.shape[1] / sim.camera.width)
+        pose = sim.poses[name]
+        ok = np.isfinite(depth)
+        acc.add((pixel_ray_grid(cam)[ok] * depth[ok][:, None]) @ np.asarray(pose.R) + np.asarray(pose.C))
+    H, _ = acc.result()
+    write_cog(out, Raster(np.where(np.isfinite(H), H, -9999.0)[None].astype(np.float32), t, ref.crs, -9999.0))
+    return out
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -159,7 +188,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         over: dict[str, Any] = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv),
                                           "camera": str(sim.camera_json)},
                                 "depth_model": {"name": "stereo" if variant == "stereo" else "oracle",
-                                                "width": args.width}}
+                                                "width": args.width},
+                                "products": {"dsm_cell": args.dsm_cell}}
         cfg = load_config(registry, None, over)
         t0 = time.perf_counter()
         summary = Runner(cfg, registry, work / variant).run(images, total=len(images))
@@ -169,6 +199,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         res["depth_maps"] = len(summary.depth_maps)
         results[variant] = res
         print(f"  {variant}: shape RMSE {res['rmse_m']:.3f} m ({seconds:.1f} s)", file=sys.stderr)
+        if variant == "oracle":
+            names = [Path(images[r["frame"]]).name for r in summary.depth_maps]
+            by_name = {Path(p).name: d for p, d in zip(images, truth_depths, strict=True)}
+            path = direct_dsm(sim, names, by_name, work / variant / "dsm.tif", work / "direct_dsm.tif")
+            res = assess(path, sim.dsm, args.step, align="none")
+            res["frames"] = names
+            results["direct"] = res
     return {
         "benchmark": "error_budget",
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -176,6 +213,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "flight": {"frames": args.frames, "strips": args.strips, "width": args.width, "seed": args.seed,
                    "gsd_m": sim.gsd},
         "step_m": args.step,
+        "dsm_cell_m": args.dsm_cell,
         "variants": results,
     }
 

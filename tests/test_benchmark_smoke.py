@@ -37,7 +37,8 @@ def test_error_budget_splits_the_dsm_error(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     data = json.loads(out.read_text())
     v = data["variants"]
-    assert set(v) == {"stereo", "oracle-on-stereo-pixels", "oracle"}
+    assert set(v) == {"stereo", "oracle-on-stereo-pixels", "oracle", "direct"}
+    assert v["direct"]["align"] == "none" and v["direct"]["nmad_m"] < 0.05 * data["flight"]["gsd_m"]
     gsd = data["flight"]["gsd_m"]
     assert v["oracle"]["nmad_m"] < 0.3 * gsd < v["stereo"]["nmad_m"]
     assert v["oracle"]["rmse_m"] < 0.7 * v["stereo"]["rmse_m"]
