@@ -54,7 +54,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--width", type=int, default=1024, help="simulated frame width, pixels")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.add_argument("--dsm-cell", type=float, default=0.0, help="DSM cell, metres (0 = the default, about 2 GSD)")
-    p.add_argument("--step", type=float, default=0.5, help="height step of the truth between cells, metres")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON result file")
     p.add_argument("--keep", type=Path, default=None, help="keep the flight and the runs here")
     return p.parse_args(argv)
@@ -94,50 +93,14 @@ def oracle_plugin(truth_depths: list[Path], on_stereo_pixels: bool) -> object:
     return Plugin()
 
 
-def step_distance(truth_on_grid: np.ndarray, step: float) -> np.ndarray:
-    """Distance in cells from each cell to the nearest cell on a height step of the truth
-    (a neighbour more than ``step`` metres higher or lower)."""
-    from scipy import ndimage
-
-    z = truth_on_grid
-    on = np.zeros(z.shape, bool)
-    with np.errstate(invalid="ignore"):
-        gx = np.abs(np.diff(z, axis=1)) > step
-        gy = np.abs(np.diff(z, axis=0)) > step
-    on[:, :-1] |= gx
-    on[:, 1:] |= gx
-    on[:-1] |= gy
-    on[1:] |= gy
-    return ndimage.distance_transform_edt(~on)
-
-
-def assess(dsm_path: Path, truth_dsm: Path, step: float, align: str = "similarity") -> dict[str, Any]:
+def assess(dsm_path: Path, truth_dsm: Path, align: str = "similarity") -> dict[str, Any]:
     """Shape error of one DSM against the truth, split by distance to the truth's height steps."""
     from zedmap_gis.io import read_raster
     from zedmap_gis.metrics import compare_dsm
-    from zedmap_gis.metrics.dsm import heights_of
 
     est, ref = read_raster(dsm_path), read_raster(truth_dsm)
-    diff: list[Any] = []
-    res = compare_dsm(est, ref, align=align, difference=diff)
-    d = diff[0].data[0].astype(np.float64)
-    # The truth as the alignment moved it, on the DSM's cells (where both have a height).
-    z_est, valid = heights_of(est)
-    zz = np.where(valid, z_est, np.nan) - d
-    dist = step_distance(zz, step)
-    ok = np.isfinite(d)
-    sse = float(np.sum(d[ok] ** 2))
-    bands = []
-    for lo, hi, name in ((0.0, 0.5, "on a step"), (0.5, 1.5, "next cell"), (1.5, np.inf, "farther")):
-        m = ok & (dist >= lo) & (dist < hi)
-        e = d[m]
-        bands.append({
-            "band": name, "cells": int(m.sum()), "share_of_cells": float(m.sum() / max(ok.sum(), 1)),
-            "rmse_m": float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan"),
-            "share_of_squared_error": float(np.sum(e ** 2) / sse) if sse > 0 else 0.0,
-            "too_high_0.5m": float(np.mean(e > 0.5)) if e.size else float("nan"),
-            "too_low_0.5m": float(np.mean(e < -0.5)) if e.size else float("nan"),
-        })
+    res = compare_dsm(est, ref, align=align)
+    bands = res["by_step_distance"]
     a = res["aligned"]
     return {"rmse_m": a["rmse"], "nmad_m": a["nmad"], "abs_p95_m": a["abs_p95"],
             "completeness": res["completeness"], "align": align,
@@ -194,7 +157,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         t0 = time.perf_counter()
         summary = Runner(cfg, registry, work / variant).run(images, total=len(images))
         seconds = time.perf_counter() - t0
-        res = assess(work / variant / "dsm.tif", sim.dsm, args.step)
+        res = assess(work / variant / "dsm.tif", sim.dsm)
         res["seconds"] = seconds
         res["depth_maps"] = len(summary.depth_maps)
         results[variant] = res
@@ -203,7 +166,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             names = [Path(images[r["frame"]]).name for r in summary.depth_maps]
             by_name = {Path(p).name: d for p, d in zip(images, truth_depths, strict=True)}
             path = direct_dsm(sim, names, by_name, work / variant / "dsm.tif", work / "direct_dsm.tif")
-            res = assess(path, sim.dsm, args.step, align="none")
+            res = assess(path, sim.dsm, align="none")
             res["frames"] = names
             results["direct"] = res
     return {
@@ -212,7 +175,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "machine": {"platform": platform.platform(), "python": platform.python_version()},
         "flight": {"frames": args.frames, "strips": args.strips, "width": args.width, "seed": args.seed,
                    "gsd_m": sim.gsd},
-        "step_m": args.step,
+        "step_m": 0.5,
         "dsm_cell_m": args.dsm_cell,
         "variants": results,
     }

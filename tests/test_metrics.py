@@ -250,6 +250,7 @@ def test_perfect_dsm_is_the_floor_of_the_comparison():
     c = compare_dsm(p, ref, align="none")
     assert c["cells"] == "estimate" and c["reference_aggregated"]
     assert c["aligned"]["rmse"] == 0.0 and c["completeness"] > 0.999  # the 3 x 3 corner cells
+    assert all(b["rmse_m"] == 0.0 for b in c["by_step_distance"]) and c["by_step_distance"][0]["cells"] > 0
     a = compare_dsm(p, ref, align="none", aggregate_reference=False)["aligned"]
     assert a["nmad"] < 1e-6 and a["median"] == 0.0
     assert 0.5 < a["rmse"] < 5.0
@@ -303,6 +304,12 @@ def test_similarity_alignment_uses_the_height_steps_on_nearly_flat_ground():
     assert res["aligned"]["rmse"] < 0.5
     assert res["aligned"]["abs_p95"] < 0.05
     assert np.nanmedian(np.abs(diff[0].data[0])) < 1e-3
+    bands = res["by_step_distance"]
+    assert [b["band"] for b in bands] == ["on a step", "next cell", "farther"]
+    assert sum(b["share_of_cells"] for b in bands) == pytest.approx(1.0)
+    assert sum(b["share_of_squared_error"] for b in bands) == pytest.approx(1.0)
+    assert 0.0 < bands[0]["share_of_cells"] < 0.2  # the walls of 25 blocks
+    assert bands[2]["rmse_m"] < 0.05 < bands[0]["rmse_m"]  # what error is left sits on the walls
 
 
 # --------------------------------------------------------------------------

@@ -287,6 +287,13 @@ def format_table(res: dict[str, Any]) -> str:
             lines.append(f"  {'RMSE ' + title:<28} {_f(s['rmse'], 3, ' m'):>14}  "
                          f"NMAD {_f(s['nmad'])} m, median {_f(s['median'])} m, "
                          f"|d| 95 % {_f(s['abs_p95'])} m, n {s['n']}")
+        bands = r.get("by_step_distance")
+        if bands:
+            lines.append(f"  {'RMSE step / next / farther':<28} "
+                         f"{' / '.join(_f(b['rmse_m'], 2) for b in bands) + ' m':>14}  "
+                         f"{' / '.join(_f(100 * b['share_of_squared_error'], 0) for b in bands)} % of the "
+                         f"squared error, on {' / '.join(_f(100 * b['share_of_cells'], 1) for b in bands)} % "
+                         "of the cells (height steps of the reference over 0.5 m)")
         fl = r.get("floor", {})
         if fl.get("status") == "ok":
             lines.append(f"  {'a flawless DSM on this grid':<28} {_f(fl['aligned']['rmse'], 3, ' m'):>14}  "

@@ -827,7 +827,10 @@ def compare_dsm(
     Returns ``offset`` (dx, dy, dz of the estimate relative to the reference,
     metres; zeros for what the alignment did not estimate), ``raw`` and
     ``aligned`` error statistics (see :func:`error_stats`), ``completeness``
-    (0 to 1) with its counts, and the settings.
+    (0 to 1) with its counts, and the settings; on the estimate's cells also
+    ``by_step_distance`` (:func:`error_by_step_distance`: the aligned
+    differences on cells on a height step of the reference, on the next cells,
+    and farther).
     """
     if align not in ALIGN_MODES:
         raise ZedmapError(f"alignment must be one of {', '.join(ALIGN_MODES)}, not {align!r}")
@@ -991,6 +994,51 @@ def compare_dsm(
     }
     if search:
         out["search"] = search
+    if on_estimate:
+        out["by_step_distance"] = error_by_step_distance(d_grid - dz, np.where(ref_valid, zr, np.nan))
+    return out
+
+
+def step_distance(heights: np.ndarray, step: float = 0.5) -> np.ndarray:
+    """Distance in cells from every cell to the nearest cell on a height step: a cell
+    with a 4-neighbour more than ``step`` metres higher or lower (NaN = unknown)."""
+    z = np.asarray(heights, dtype=np.float64)
+    on = np.zeros(z.shape, bool)
+    with np.errstate(invalid="ignore"):
+        gx = np.abs(np.diff(z, axis=1)) > step
+        gy = np.abs(np.diff(z, axis=0)) > step
+    on[:, :-1] |= gx
+    on[:, 1:] |= gx
+    on[:-1] |= gy
+    on[1:] |= gy
+    if not on.any():
+        return np.full(z.shape, np.inf)
+    return ndimage.distance_transform_edt(~on)
+
+
+STEP_BANDS = ((0.0, 0.5, "on a step"), (0.5, 1.5, "next cell"), (1.5, math.inf, "farther"))
+
+
+def error_by_step_distance(d: np.ndarray, reference: np.ndarray, step: float = 0.5) -> list[dict[str, Any]]:
+    """The height differences ``d`` (metres, NaN where not compared) split by the cells'
+    distance to the height steps of ``reference`` (same grid; :func:`step_distance`):
+    cells on a step, the next cells, and the rest. Per band: cells, share of the cells,
+    RMSE, share of the squared error, and the shares more than 0.5 m too high / too low."""
+    dist = step_distance(reference, step)
+    ok = np.isfinite(d)
+    sse = float(np.sum(d[ok] ** 2))
+    n = max(int(ok.sum()), 1)
+    out = []
+    for lo, hi, name in STEP_BANDS:
+        e = d[ok & (dist >= lo) & (dist < hi)]
+        has = e.size > 0
+        out.append({
+            "band": name, "cells": int(e.size), "share_of_cells": e.size / n,
+            "rmse_m": float(np.sqrt(np.mean(e ** 2))) if has else float("nan"),
+            "share_of_squared_error": float(np.sum(e ** 2) / sse) if sse > 0 else 0.0,
+            "too_high_0.5m": float(np.mean(e > 0.5)) if has else float("nan"),
+            "too_low_0.5m": float(np.mean(e < -0.5)) if has else float("nan"),
+        })
     return out
 
 
@@ -1001,6 +1049,7 @@ __all__ = [
     "area_mask",
     "compare_dsm",
     "dsm_quality",
+    "error_by_step_distance",
     "error_stats",
     "heights_of",
     "hull_mask",
@@ -1009,4 +1058,5 @@ __all__ = [
     "nmad",
     "polygon_mask",
     "sample",
+    "step_distance",
 ]
