@@ -80,7 +80,7 @@ def oracle_plugin(truth_depths: list[Path], on_stereo_pixels: bool) -> object:
             scale = np.float32(np.median(dm.depth[both] / true[both])) if both.any() else np.float32(1.0)
             keep = np.isfinite(dm.depth) if on_stereo_pixels else np.isfinite(true)
             dm.depth = np.where(keep, true * scale, np.nan).astype(np.float32)
-            dm.confidence = np.where(np.isfinite(dm.depth), np.maximum(dm.confidence, 1.0), 0.0).astype(np.float32)
+            dm.confidence = np.isfinite(dm.depth).astype(np.float32)
             dm.backend = "oracle"
             return dm
 

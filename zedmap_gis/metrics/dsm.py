@@ -64,6 +64,8 @@ AREA_MODES = ("hull", "extent")
 EDGE_LOSS_CELLS = 4.0
 # Gaussian smoothings (cells) of both surfaces for the first passes of that refinement.
 SMOOTH_CELLS = (4.0, 2.0, 1.0)
+# Rows of a fine reference rasterised at a time (bounds the memory of its samples).
+REFERENCE_CHUNK_ROWS = 4096
 
 
 # --------------------------------------------------------------------------
@@ -639,13 +641,14 @@ def _fit_similarity(
     # Last, every cell (edges included) under a soft L1 loss: the trimmed fit above keeps
     # the flat cells, where a horizontal misfit costs little height, and leaves out the
     # height steps, where it costs most (on a nearly flat block it can miss by a cell).
-    xs, ys, zs = samples if samples is not None else (x[:0], y[:0], z[:0])
-    stride = max(1, len(xs) // 20_000)
-    xs, ys, zs = xs[::stride], ys[::stride], zs[::stride]
+    if samples is None:
+        return p, model, n_fev
+    stride = max(1, len(samples[0]) // 20_000)
+    xs, ys, zs = (a[::stride] for a in samples)
     # Smoothed first (the steps become slopes: a smooth cost a gradient method can follow
     # over several cells), then sharp.
     stages: list[tuple[_Sampler, np.ndarray]] = []
-    if reference is not None and samples is not None:
+    if reference is not None:
         for sigma in SMOOTH_CELLS:
             est_b = _blurred(sampler.est, sigma)
             smp = _Sampler(est_b, est_b.crs, "bilinear")  # same CRS: the reference was aggregated
@@ -654,7 +657,7 @@ def _fit_similarity(
     stages.append((sampler, zs))
     for smp, zz in stages:
         ok = np.isfinite(model.residual(smp, p, xs, ys, zz))
-        if samples is None or ok.sum() < 100:
+        if ok.sum() < 100:
             continue
         xo, yo, zo = xs[ok], ys[ok], zz[ok]
 
@@ -692,8 +695,7 @@ def aggregate_max(reference: Raster, cell: float, like: Raster | None = None) ->
         n_cols = int(math.ceil((xs[1] - x0) / cell - 1e-9))
         n_rows = int(math.ceil((y1 - ys[0]) / cell - 1e-9))
         dst_t = Affine(cell, 0.0, x0, 0.0, -cell, y1)
-        grid = _Grid(np.zeros((n_rows, n_cols)), np.zeros((n_rows, n_cols), bool), dst_t, reference.crs)
-        z = _reference_on_grid(reference, grid, None, 512)
+        z = _reference_on_grid(reference, _grid_of(dst_t, (n_rows, n_cols)))
         return Raster(np.where(np.isfinite(z), z, -9999.0)[None].astype(np.float32), dst_t, reference.crs,
                       -9999.0)
     from affine import Affine
@@ -714,48 +716,49 @@ def aggregate_max(reference: Raster, cell: float, like: Raster | None = None) ->
                   -9999.0)
 
 
-def _reference_on_grid(reference: Raster, est: _Grid, move: Any, chunk_rows: int) -> np.ndarray:
-    """A fine reference on the estimate's grid (same CRS, north-up): every valid
-    reference cell centre a surface sample (x, y, height; metres), moved by
-    ``move(x, y, z)`` (the alignment; ``None`` = as is), each estimate cell the
-    highest sample inside it, NaN without one. Row chunks bound the memory."""
+def _grid_of(transform: Any, shape: tuple[int, ...]) -> Any:
+    """The products' :class:`~zedmap_gis.products.grid.Grid` of a north-up transform and shape."""
+    from ..products.grid import Grid
+
+    return Grid(x0=transform.c, y1=transform.f, cell=transform.a, rows=int(shape[-2]), cols=int(shape[-1]))
+
+
+def _reference_on_grid(reference: Raster, grid: Any, move: Any = None) -> np.ndarray:
+    """A fine reference on ``grid`` (a products Grid, same CRS): every valid reference
+    cell centre a surface sample (x, y, height; metres), moved by ``move(x, y, z)``
+    (the alignment; ``None`` = as is), each cell the highest sample inside it, NaN
+    without one (:class:`~zedmap_gis.products.dsm.MaxRaster`, fed in row chunks)."""
+    from ..products.dsm import MaxRaster
+
     ref = _Grid.of(reference)
-    t, rt = est.transform, reference.transform
-    rows, cols = est.z.shape
-    cell = t.a
-    out = np.full(rows * cols, -np.inf)
+    rt = reference.transform
     if move is None and rt.b == 0 and rt.d == 0 and rt.a > 0 and rt.e < 0:
         # Unmoved, both north-up: the cells of the reference's columns and rows are
         # monotonic, so the maximum is two reductions over runs of the same cell.
-        ci = np.floor((rt.c + rt.a * (np.arange(ref.z.shape[1]) + 0.5) - t.c) / cell).astype(np.int64)
-        ri = np.floor((t.f - (rt.f + rt.e * (np.arange(ref.z.shape[0]) + 0.5))) / cell).astype(np.int64)
-        kc = np.flatnonzero((ci >= 0) & (ci < cols))
-        kr = np.flatnonzero((ri >= 0) & (ri < rows))
+        out = np.full(grid.shape, np.nan)
+        c = np.floor((rt.c + rt.a * (np.arange(ref.z.shape[1]) + 0.5) - grid.x0) / grid.cell).astype(np.int64)
+        r = np.floor((grid.y1 - (rt.f + rt.e * (np.arange(ref.z.shape[0]) + 0.5))) / grid.cell).astype(np.int64)
+        kc = np.flatnonzero((c >= 0) & (c < grid.cols))
+        kr = np.flatnonzero((r >= 0) & (r < grid.rows))
         if len(kc) and len(kr):
-            ci, ri = ci[kc], ri[kr]
-            cb = np.flatnonzero(np.r_[True, np.diff(ci) != 0])
-            rb = np.flatnonzero(np.r_[True, np.diff(ri) != 0])
-            z = np.where(ref.valid[kr[0]:kr[-1] + 1, kc[0]:kc[-1] + 1], ref.z[kr[0]:kr[-1] + 1, kc[0]:kc[-1] + 1],
-                         -np.inf)
-            zc = np.maximum.reduceat(z, cb, axis=1)
-            del z
-            zz = np.maximum.reduceat(zc, rb, axis=0)
-            out.reshape(rows, cols)[np.ix_(ri[rb], ci[cb])] = zz
-    else:
-        step = max(1, chunk_rows * 8)
-        for r0 in range(0, ref.z.shape[0], step):
-            rr, cc = np.nonzero(ref.valid[r0:r0 + step])
-            rr = rr + r0
-            x, y = ref.centres(rr, cc)
-            z = ref.z[rr, cc].astype(np.float64)
-            if move is not None:
-                x, y, z = move(x, y, z)
-            c = np.floor((x - t.c) / cell).astype(np.int64)
-            r = np.floor((t.f - y) / cell).astype(np.int64)
-            ok = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
-            np.maximum.at(out, r[ok] * cols + c[ok], z[ok])
-    out[~np.isfinite(out)] = np.nan
-    return out.reshape(rows, cols)
+            c, r = c[kc], r[kr]
+            cb = np.flatnonzero(np.r_[True, np.diff(c) != 0])
+            rb = np.flatnonzero(np.r_[True, np.diff(r) != 0])
+            win = np.s_[kr[0]:kr[-1] + 1, kc[0]:kc[-1] + 1]
+            z = np.maximum.reduceat(np.where(ref.valid[win], ref.z[win], -np.inf), cb, axis=1)
+            z = np.maximum.reduceat(z, rb, axis=0)
+            out[np.ix_(r[rb], c[cb])] = np.where(np.isfinite(z), z, np.nan)
+        return out
+    acc = MaxRaster(grid)
+    for r0 in range(0, ref.z.shape[0], REFERENCE_CHUNK_ROWS):
+        rr, cc = np.nonzero(ref.valid[r0:r0 + REFERENCE_CHUNK_ROWS])
+        rr = rr + r0
+        x, y = ref.centres(rr, cc)
+        z = ref.z[rr, cc].astype(np.float64)
+        if move is not None:
+            x, y, z = move(x, y, z)
+        acc.add(np.column_stack([x, y, z]))
+    return acc.result()[0]
 
 
 def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True) -> Raster:
@@ -778,7 +781,7 @@ def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True) -> Ras
     lt = like.transform
     if lt.b != 0 or lt.d != 0 or lt.e != -lt.a:
         raise ZedmapError("perfect_dsm: the grid must be north-up with square cells")
-    out = _reference_on_grid(reference, _Grid.of(like), None, 512)
+    out = _reference_on_grid(reference, _grid_of(lt, like.data.shape))
     if only_valid:
         out[~heights_of(like)[1]] = np.nan
     nodata = -9999.0
@@ -892,6 +895,8 @@ def compare_dsm(
         raise ZedmapError("the estimated and reference DSMs do not overlap")
     d_raw = zest[both] - ref.z[both]
 
+    et = estimate.transform
+    on_estimate = cells == "auto" and aggregated and et.b == 0 and et.d == 0 and et.e == -et.a
     dx = dy = 0.0
     sim: _Similarity2p5 | None = None
     p_sim = np.zeros(7)
@@ -928,6 +933,28 @@ def compare_dsm(
             search.update(rotation_deg=math.degrees(p_sim[3]), tilt_x=float(p_sim[4]), tilt_y=float(p_sim[5]),
                           scale=math.exp(p_sim[6]), fit_evaluations=n_fev)
             dx, dy = float(p_sim[0]), float(p_sim[1])
+    if on_estimate:
+        # The statistics on the estimate's own cells: the fine reference, moved by the
+        # alignment found, rasterised there with the max-per-cell rule (no interpolation).
+        def move(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            if sim is not None:
+                return sim.moved(p_sim, x, y, z)
+            return x + dx, y + dy, z
+
+        grid = _grid_of(estimate.transform, est.z.shape)
+        zr_raw = _reference_on_grid(fine, grid)
+        zr = zr_raw if align in ("none", "vertical") else _reference_on_grid(fine, grid, move)
+        in_area = polygon_mask(poly, est.transform, est.z.shape)
+        d_raw = (est.z - zr_raw)[est.valid & np.isfinite(zr_raw)]
+        ref_valid = np.isfinite(zr)
+        both_s = est.valid & ref_valid
+        if not both_s.any():
+            raise ZedmapError("the estimated and reference DSMs do not overlap")
+        d_grid = est.z - zr  # NaN where either has no height
+        d_shift = d_grid[both_s]
+        n_ref_area = int((ref_valid & in_area).sum())
+        n_both_area = int((both_s & in_area).sum())
+    elif align in ("xyz", "rigid", "similarity"):
         # Re-sample the whole grid with the transform found.
         d_grid = np.full(ref.z.shape, np.nan)
         for r0 in range(0, rows, chunk_rows):
@@ -943,37 +970,11 @@ def compare_dsm(
     else:
         d_grid = np.where(both, zest - ref.z, np.nan)
         d_shift = d_raw
-    grid_t, grid_crs = reference.transform, reference.crs
-    et = estimate.transform
-    on_estimate = cells == "auto" and aggregated and et.b == 0 and et.d == 0 and et.e == -et.a
-    if on_estimate:
-        # The statistics on the estimate's own cells: the fine reference, moved by the
-        # alignment found, rasterised there with the max-per-cell rule (no interpolation).
-        sim_p = p_sim
-
-        def move(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            if sim is not None:
-                return sim.moved(sim_p, x, y, z)
-            return x + dx, y + dy, z
-
-        zr_raw = _reference_on_grid(fine, est, None, chunk_rows)
-        zr = zr_raw if align in ("none", "vertical") else _reference_on_grid(fine, est, move, chunk_rows)
-        in_area = polygon_mask(poly, est.transform, est.z.shape)
-        raw_both = est.valid & np.isfinite(zr_raw)
-        d_raw = est.z[raw_both] - zr_raw[raw_both]
-        ref_valid = np.isfinite(zr)
-        both_s = est.valid & ref_valid
-        if not both_s.any():
-            raise ZedmapError("the estimated and reference DSMs do not overlap")
-        d_grid = np.where(both_s, est.z - np.where(ref_valid, zr, 0.0), np.nan)
-        d_shift = d_grid[both_s]
-        n_ref_area = int((ref_valid & in_area).sum())
-        n_both_area = int((both_s & in_area).sum())
-        grid_t, grid_crs = estimate.transform, estimate.crs
     dz = float(np.median(d_shift)) if align != "none" else 0.0
     d_aligned = d_shift - dz
     if difference is not None:
-        difference.append(Raster((d_grid - dz).astype(np.float32)[None], grid_t, grid_crs, float("nan")))
+        t_out = estimate.transform if on_estimate else reference.transform
+        difference.append(Raster((d_grid - dz).astype(np.float32)[None], t_out, reference.crs, float("nan")))
     out: dict[str, Any] = {
         "align": align,
         "resampling": resampling,
@@ -995,7 +996,7 @@ def compare_dsm(
     if search:
         out["search"] = search
     if on_estimate:
-        out["by_step_distance"] = error_by_step_distance(d_grid - dz, np.where(ref_valid, zr, np.nan))
+        out["by_step_distance"] = error_by_step_distance(d_grid - dz, zr)
     return out
 
 
