@@ -258,6 +258,72 @@ def test_perfect_dsm_is_the_floor_of_the_comparison():
         perfect_dsm(ref, Raster(like.data, like.transform, "EPSG:4326", -9999.0))
 
 
+def _column_scene() -> tuple[Raster, Raster]:
+    """A fine reference of flat-topped columns (0.05 m cells: blocks whose walls fall at every
+    phase of a 0.17 m lattice) and the exact max-per-cell DSM of its surface on that lattice,
+    made of dense surface samples (7 x 7 per column, the outer ones 0.1 % of a cell inside)."""
+    from zedmap_gis.products.dsm import rasterize_max
+    from zedmap_gis.products.grid import Grid
+
+    fine, coarse = 0.05, 0.17
+    z = np.zeros((300, 300))
+    for i in range(10):
+        z[20 + 27 * i:40 + 27 * i + i, 30 + i:150 + 3 * i] = 4.0 + i
+    z[60:80, 200:240] = 10.0
+    ref = raster(z, cell=fine)
+    f = np.linspace(-0.499, 0.499, 7)
+    fu, fv = np.meshgrid(f, f)
+    rows, cols = np.mgrid[0:300, 0:300]
+    x = 500000.0 + (cols[..., None] + 0.5 + fu.ravel()) * fine
+    y = 5000000.0 + 300 * fine - (rows[..., None] + 0.5 + fv.ravel()) * fine
+    pts = np.column_stack([x.ravel(), y.ravel(), np.repeat(z.ravel(), fu.size)])
+    grid = Grid(x0=500000.0 + 0.37 * coarse, y1=5000000.0 + 300 * fine - 0.21 * coarse, cell=coarse,
+                rows=85, cols=85)
+    H, _ = rasterize_max(pts, grid)
+    est = Raster(np.where(np.isfinite(H), H, -9999.0)[None].astype(np.float32), grid.transform, CRS, -9999.0)
+    return ref, est
+
+
+def test_column_reference_counts_every_column_a_cell_overlaps():
+    """The simulator's truth is a field of flat-topped columns: the highest point of a coarser
+    cell is the top of the highest column that overlaps it, however little. A DSM made of
+    exact surface samples must score zero against it with the columns rule, and is never too
+    high; the cell-centre rule misses roof slivers narrower than half a reference cell and
+    calls the DSM too high there."""
+    from dataclasses import replace
+
+    ref, est = _column_scene()
+    assert compare_dsm(ref, ref, align="none")["reference_surface"] == "points"  # untagged
+    cols_ = compare_dsm(est, ref, align="none", surface="columns")
+    assert cols_["reference_surface"] == "columns" and cols_["cells"] == "estimate"
+    assert cols_["aligned"]["rmse"] == 0.0 and cols_["completeness"] == 1.0
+    pts_ = compare_dsm(est, ref, align="none", surface="points")
+    d = pts_["aligned"]
+    assert d["rmse"] > 0.5 and d["max_abs"] >= 10.0
+    assert pts_["by_step_distance"][0]["too_high_0.5m"] > 0.02  # the slivers, on the walls
+    assert pts_["by_step_distance"][0]["too_low_0.5m"] == 0.0
+    # The simulator's tag selects the rule; the floor stays zero under either rule.
+    tagged = replace(ref, tags={"ZEDMAP_SURFACE": "columns"})
+    assert compare_dsm(est, tagged, align="none")["aligned"]["rmse"] == 0.0
+    for surface in ("points", "columns"):
+        floor = compare_dsm(perfect_dsm(ref, est, surface=surface), ref, align="none", surface=surface)
+        assert floor["aligned"]["rmse"] == 0.0
+    # The path that moves the reference by an alignment gives the same cells: unmoved, and
+    # moved by a shift onto a grid shifted by as much.
+    from zedmap_gis.metrics.dsm import _grid_of, _reference_on_grid
+
+    grid = _grid_of(est.transform, est.data.shape)
+    moved_grid = _grid_of(Affine.translation(0.06, -0.04) @ est.transform, est.data.shape)
+    for surface in ("points", "columns"):
+        fast = _reference_on_grid(ref, grid, surface=surface)
+        same = _reference_on_grid(ref, grid, lambda x, y, z: (x, y, z), surface)
+        moved = _reference_on_grid(ref, moved_grid, lambda x, y, z: (x + 0.06, y - 0.04, z), surface)
+        np.testing.assert_array_equal(same, fast)
+        np.testing.assert_array_equal(moved, fast)
+    with pytest.raises(ZedmapError, match="reference surface"):
+        compare_dsm(est, ref, surface="pixels")
+
+
 def _blocks_scene(fine: float, n: int, seed: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gently sloping ground (3 cm per 10 m) with 25 flat-roofed blocks of random size,
     height and orientation: cell centres (x, y) metres and heights (n x n)."""
@@ -523,6 +589,23 @@ def test_cli_evaluate_json(tmp_path, capsys, sim):
     assert main(["evaluate", str(est_p), "--reference", str(ref_p)]) == 0
     text = capsys.readouterr().out
     assert "coverage" in text and "NMAD" in text and "completeness" in text and "flawless DSM" in text
+
+
+def test_cli_evaluate_reference_surface(tmp_path, capsys):
+    """``--reference-surface``: auto reads the reference's ZEDMAP_SURFACE tag (the simulator's);
+    points and columns can be forced; the table says which rule was used."""
+    ref, est = _column_scene()
+    ref.tags = {"ZEDMAP_SURFACE": "columns"}
+    ref_p, est_p = write_cog(tmp_path / "ref.tif", ref), write_cog(tmp_path / "est.tif", est)
+    for surface, rmse_zero in (("auto", True), ("columns", True), ("points", False)):
+        assert main(["evaluate", str(est_p), "--reference", str(ref_p), "--align", "none",
+                     "--reference-surface", surface, "--json"]) == 0
+        r = json.loads(capsys.readouterr().out)["reference"]
+        assert r["reference_surface"] == ("columns" if surface == "auto" else surface)
+        assert (r["aligned"]["rmse"] == 0.0) == rmse_zero
+        assert r["floor"]["aligned"]["rmse"] == 0.0
+    assert main(["evaluate", str(est_p), "--reference", str(ref_p)]) == 0
+    assert "reference as columns" in capsys.readouterr().out
 
 
 def test_cli_evaluate_errors(tmp_path, capsys):

@@ -172,7 +172,8 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
               f"{sh['search']['rotation_deg']:+.2f} deg, scale {sh['search']['scale']:.4f})")
         fl = result["dsm_shape_floor"]["aligned"]
         print(f"                   a flawless DSM on this grid scores RMSE {fl['rmse']:.3f} m, NMAD {fl['nmad']:.3f} m "
-              f"(what the comparison itself adds; compared on the {sh['cells']}'s cells)")
+              f"(what the comparison itself adds; compared on the {sh['cells']}'s cells, the truth "
+              f"as {sh.get('reference_surface', 'points')})")
     if "markers" in result:
         sep = result["markers"]["separations"]
         print(f"  marker distances horizontal {sep['mean_err_xy']:.3f} m ({sep['mean_rel_xy']:.2f} %), "

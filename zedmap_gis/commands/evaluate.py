@@ -67,6 +67,11 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
                    help="largest horizontal shift searched by --align xyz (metres, default 10)")
     g.add_argument("--difference", metavar="TIF",
                    help="write the aligned height difference (estimate - reference, m) as a COG")
+    g.add_argument("--reference-surface", choices=("auto", "points", "columns"), default="auto",
+                   help="what a finer reference's cells stand for when aggregated onto the DSM's cells: "
+                        "surface samples at their centres (points), or flat-topped columns counted in every "
+                        "cell they overlap (columns, the simulator's scene); auto (default) reads the "
+                        "reference's ZEDMAP_SURFACE tag, else points")
     g = p.add_argument_group("markers (paper Eq. 4)")
     g.add_argument("--markers", metavar="GCP_LIST", help="OpenDroneMap gcp_list.txt with marker image observations")
     g.add_argument("--run", metavar="RUN_DIR", help="run folder with poses.json (or a poses JSON file)")
@@ -202,7 +207,8 @@ def evaluate(args: argparse.Namespace, progress: Progress | None = None) -> dict
         diff: list = []
         try:
             res = compare_dsm(dsm, ref, align=args.align, resampling=args.resampling, area=area,
-                              max_shift=args.max_shift, difference=diff if args.difference else None)
+                              max_shift=args.max_shift, difference=diff if args.difference else None,
+                              surface=args.reference_surface)
         except ZedmapError as exc:
             raise ZedmapError(str(exc), args.reference) from None
         if args.difference and diff:
@@ -244,8 +250,9 @@ def _floor(dsm: Any, ref: Any, args: argparse.Namespace, area: Any) -> dict[str,
     from ..metrics import compare_dsm, perfect_dsm
 
     try:
-        res = compare_dsm(perfect_dsm(ref, dsm), ref, align=args.align, resampling=args.resampling, area=area,
-                          max_shift=args.max_shift)
+        res = compare_dsm(perfect_dsm(ref, dsm, surface=args.reference_surface), ref, align=args.align,
+                          resampling=args.resampling, area=area, max_shift=args.max_shift,
+                          surface=args.reference_surface)
     except ZedmapError as exc:
         return {"status": f"not computed: {exc}"}
     return {"status": "ok", "definition": "the reference rasterised with the max rule on the estimate's grid "
@@ -279,7 +286,8 @@ def format_table(res: dict[str, Any]) -> str:
     if r:
         o = r["offset"]
         lines.append(f"reference DSM {r['path']} (align {r['align']}, {r['resampling']}, "
-                     f"on the {r.get('cells', 'reference')}'s cells)")
+                     f"on the {r.get('cells', 'reference')}'s cells"
+                     + (f", reference as {r['reference_surface']}" if r.get("reference_aggregated") else "") + ")")
         lines.append(f"  {'offset est - ref':<28} {'':>14}  dx {_f(o['dx'])} m, dy {_f(o['dy'])} m, "
                      f"dz {_f(o['dz'])} m")
         for key, title in (("raw", "before alignment"), ("aligned", "after alignment")):

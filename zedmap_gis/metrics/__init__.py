@@ -11,7 +11,7 @@ function returns JSON-ready dicts (NaN where a value is undefined).
 """
 
 from .cloud import cloud_to_cloud
-from .dsm import compare_dsm, dsm_quality, nmad, perfect_dsm
+from .dsm import compare_dsm, dsm_quality, nmad, perfect_dsm, reference_surface
 from .markers import evaluate_markers, parse_gcp_list, read_poses, separation_errors, triangulate
 
 __all__ = [
@@ -23,6 +23,7 @@ __all__ = [
     "parse_gcp_list",
     "perfect_dsm",
     "read_poses",
+    "reference_surface",
     "separation_errors",
     "triangulate",
 ]

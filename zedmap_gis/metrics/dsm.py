@@ -22,7 +22,10 @@ Paper metrics on one DSM (:func:`dsm_quality`):
 
 Reference comparison (:func:`compare_dsm`): a reference finer than the
 estimate is first aggregated onto the estimate's lattice with the DSM's own
-max-per-cell rule. The alignment is searched with the estimate sampled at
+max-per-cell rule, its cells taken as surface samples at their centres or,
+for a height field of flat-topped columns such as the simulator's scene, as
+columns that count in every cell they overlap (:func:`reference_surface`).
+The alignment is searched with the estimate sampled at
 the reference's cell centres (bilinear or nearest, in the reference CRS);
 the statistics are then taken on the estimate's own cells, the fine
 reference moved by the alignment and aggregated there (no interpolation
@@ -66,6 +69,12 @@ EDGE_LOSS_CELLS = 4.0
 SMOOTH_CELLS = (4.0, 2.0, 1.0)
 # Rows of a fine reference rasterised at a time (bounds the memory of its samples).
 REFERENCE_CHUNK_ROWS = 4096
+# How a reference's cells stand for its surface (see reference_surface), and its tag.
+REFERENCE_SURFACES = ("points", "columns")
+SURFACE_TAG = "ZEDMAP_SURFACE"
+# A column's corners are sampled this fraction of a cell inside it (so that a corner on a
+# coarser cell's edge falls in the cell the column overlaps, not in its neighbour).
+COLUMN_INSET = 1e-6
 
 
 # --------------------------------------------------------------------------
@@ -675,13 +684,15 @@ def _fit_similarity(
     return p, model, n_fev
 
 
-def aggregate_max(reference: Raster, cell: float, like: Raster | None = None) -> Raster:
+def aggregate_max(reference: Raster, cell: float, like: Raster | None = None, surface: str = "auto") -> Raster:
     """The reference on a coarser grid of ``cell`` metres: each cell the *highest*
     reference height inside it (the DSM's own max-per-cell rule), nodata where
     the reference has none. Same CRS; same origin, or, with a north-up ``like``
-    raster of ``cell`` metres, cells on ``like``'s lattice (the reference's cell
-    centres rasterised as surface samples, so that a flawless DSM on ``like``'s
-    grid equals the aggregated reference cell for cell)."""
+    raster of ``cell`` metres, cells on ``like``'s lattice (the reference's
+    surface samples rasterised there, see :func:`reference_surface` for
+    ``surface``, so that a flawless DSM on ``like``'s grid equals the aggregated
+    reference cell for cell)."""
+    surface = reference_surface(reference, surface)
     lt = like.transform if like is not None else None
     if lt is not None and lt.b == 0 and lt.d == 0 and lt.e == -lt.a and abs(lt.a - cell) < 1e-9:
         from affine import Affine
@@ -695,7 +706,7 @@ def aggregate_max(reference: Raster, cell: float, like: Raster | None = None) ->
         n_cols = int(math.ceil((xs[1] - x0) / cell - 1e-9))
         n_rows = int(math.ceil((y1 - ys[0]) / cell - 1e-9))
         dst_t = Affine(cell, 0.0, x0, 0.0, -cell, y1)
-        z = _reference_on_grid(reference, _grid_of(dst_t, (n_rows, n_cols)))
+        z = _reference_on_grid(reference, _grid_of(dst_t, (n_rows, n_cols)), surface=surface)
         return Raster(np.where(np.isfinite(z), z, -9999.0)[None].astype(np.float32), dst_t, reference.crs,
                       -9999.0)
     from affine import Affine
@@ -723,49 +734,88 @@ def _grid_of(transform: Any, shape: tuple[int, ...]) -> Any:
     return Grid(x0=transform.c, y1=transform.f, cell=transform.a, rows=int(shape[-2]), cols=int(shape[-1]))
 
 
-def _reference_on_grid(reference: Raster, grid: Any, move: Any = None) -> np.ndarray:
-    """A fine reference on ``grid`` (a products Grid, same CRS): every valid reference
-    cell centre a surface sample (x, y, height; metres), moved by ``move(x, y, z)``
-    (the alignment; ``None`` = as is), each cell the highest sample inside it, NaN
-    without one (:class:`~zedmap_gis.products.dsm.MaxRaster`, fed in row chunks)."""
+def reference_surface(reference: Raster, surface: str = "auto") -> str:
+    """How a reference's cells stand for its surface: ``"points"`` or ``"columns"``.
+
+    ``"points"``: each cell centre is a surface sample (a DSM interpolated
+    from a LiDAR or photogrammetric cloud). ``"columns"``: each cell is a
+    flat-topped column over its whole area (a height field made of cells,
+    like the simulator's scene), so the highest point of a coarser cell is the
+    top of the highest column that overlaps it. ``"auto"`` reads the
+    reference's ``ZEDMAP_SURFACE`` tag (written by the simulator) and falls
+    back to ``"points"``.
+    """
+    if surface == "auto":
+        surface = str((reference.tags or {}).get(SURFACE_TAG, "points")).lower()
+    if surface not in REFERENCE_SURFACES:
+        raise ZedmapError(f"reference surface must be one of {', '.join(REFERENCE_SURFACES)}, not {surface!r}")
+    return surface
+
+
+def _sample_offsets(surface: str) -> list[tuple[float, float]]:
+    """Where in a reference cell (fractions of a cell from its centre) its surface is
+    sampled: the centre for points; the four corners, a hair inside, for columns (a
+    column that overlaps a coarser cell has a corner inside it)."""
+    if surface == "columns":
+        h = 0.5 - COLUMN_INSET
+        return [(-h, -h), (-h, h), (h, -h), (h, h)]
+    return [(0.0, 0.0)]
+
+
+def _reference_on_grid(reference: Raster, grid: Any, move: Any = None, surface: str = "points") -> np.ndarray:
+    """A fine reference on ``grid`` (a products Grid, same CRS), each cell the highest
+    reference surface sample inside it, NaN without one. The samples (x, y, height;
+    metres) are the valid reference cell centres for ``surface="points"``, the corners
+    of every valid cell's column for ``"columns"`` (see :func:`reference_surface`),
+    moved by ``move(x, y, z)`` (the alignment; ``None`` = as is), accumulated by
+    :class:`~zedmap_gis.products.dsm.MaxRaster` in row chunks."""
     from ..products.dsm import MaxRaster
 
     ref = _Grid.of(reference)
     rt = reference.transform
+    offsets = _sample_offsets(surface)
     if move is None and rt.b == 0 and rt.d == 0 and rt.a > 0 and rt.e < 0:
         # Unmoved, both north-up: the cells of the reference's columns and rows are
         # monotonic, so the maximum is two reductions over runs of the same cell.
         out = np.full(grid.shape, np.nan)
-        c = np.floor((rt.c + rt.a * (np.arange(ref.z.shape[1]) + 0.5) - grid.x0) / grid.cell).astype(np.int64)
-        r = np.floor((grid.y1 - (rt.f + rt.e * (np.arange(ref.z.shape[0]) + 0.5))) / grid.cell).astype(np.int64)
-        kc = np.flatnonzero((c >= 0) & (c < grid.cols))
-        kr = np.flatnonzero((r >= 0) & (r < grid.rows))
-        if len(kc) and len(kr):
+        for oc, orow in offsets:
+            c = np.floor((rt.c + rt.a * (np.arange(ref.z.shape[1]) + 0.5 + oc) - grid.x0) / grid.cell)
+            r = np.floor((grid.y1 - (rt.f + rt.e * (np.arange(ref.z.shape[0]) + 0.5 + orow))) / grid.cell)
+            c, r = c.astype(np.int64), r.astype(np.int64)
+            kc = np.flatnonzero((c >= 0) & (c < grid.cols))
+            kr = np.flatnonzero((r >= 0) & (r < grid.rows))
+            if not (len(kc) and len(kr)):
+                continue
             c, r = c[kc], r[kr]
             cb = np.flatnonzero(np.r_[True, np.diff(c) != 0])
             rb = np.flatnonzero(np.r_[True, np.diff(r) != 0])
             win = np.s_[kr[0]:kr[-1] + 1, kc[0]:kc[-1] + 1]
             z = np.maximum.reduceat(np.where(ref.valid[win], ref.z[win], -np.inf), cb, axis=1)
             z = np.maximum.reduceat(z, rb, axis=0)
-            out[np.ix_(r[rb], c[cb])] = np.where(np.isfinite(z), z, np.nan)
+            z = np.where(np.isfinite(z), z, np.nan)
+            ix = np.ix_(r[rb], c[cb])
+            out[ix] = np.fmax(out[ix], z)
         return out
     acc = MaxRaster(grid)
     for r0 in range(0, ref.z.shape[0], REFERENCE_CHUNK_ROWS):
         rr, cc = np.nonzero(ref.valid[r0:r0 + REFERENCE_CHUNK_ROWS])
         rr = rr + r0
-        x, y = ref.centres(rr, cc)
-        z = ref.z[rr, cc].astype(np.float64)
-        if move is not None:
-            x, y, z = move(x, y, z)
-        acc.add(np.column_stack([x, y, z]))
+        z0 = ref.z[rr, cc].astype(np.float64)
+        for oc, orow in offsets:
+            x, y = ref.centres(rr + orow, cc + oc)
+            z = z0
+            if move is not None:
+                x, y, z = move(x, y, z)
+            acc.add(np.column_stack([x, y, z]))
     return acc.result()[0]
 
 
-def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True) -> Raster:
+def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True, surface: str = "auto") -> Raster:
     """The reference as a flawless reconstruction would give it on ``like``'s grid.
 
-    Every valid reference cell centre is a surface sample (x, y, height in
-    metres); each cell of ``like``'s north-up grid takes the highest sample
+    The reference's surface samples (x, y, height in metres: its cell centres,
+    or the corners of its columns, see :func:`reference_surface` for
+    ``surface``); each cell of ``like``'s north-up grid takes the highest sample
     inside it, the DSM's own max-per-cell rule, and stays nodata without one
     (and, with ``only_valid``, where ``like`` has no value, so that both cover
     the same cells). Compared with the reference by :func:`compare_dsm`, it
@@ -781,7 +831,7 @@ def perfect_dsm(reference: Raster, like: Raster, only_valid: bool = True) -> Ras
     lt = like.transform
     if lt.b != 0 or lt.d != 0 or lt.e != -lt.a:
         raise ZedmapError("perfect_dsm: the grid must be north-up with square cells")
-    out = _reference_on_grid(reference, _grid_of(lt, like.data.shape))
+    out = _reference_on_grid(reference, _grid_of(lt, like.data.shape), surface=reference_surface(reference, surface))
     if only_valid:
         out[~heights_of(like)[1]] = np.nan
     nodata = -9999.0
@@ -800,6 +850,7 @@ def compare_dsm(
     aggregate_reference: bool = True,
     difference: list[Raster] | None = None,
     cells: str = "auto",
+    surface: str = "auto",
 ) -> dict[str, Any]:
     """Height difference ``estimate - reference`` on the reference grid (metres).
 
@@ -815,10 +866,17 @@ def compare_dsm(
     estimate's own cells whenever the reference was aggregated, else on the
     reference's; ``"reference"`` always on the reference's. On the
     estimate's cells the fine reference is moved by the alignment found and
-    rasterised onto the estimate's grid with the max-per-cell rule (its
-    cell centres as surface samples), so no cell is interpolated across a
-    height step and a flawless DSM scores zero; on the reference's cells the
-    estimate is resampled (``resampling``) at the reference's cell centres.
+    rasterised onto the estimate's grid with the max-per-cell rule, so no
+    cell is interpolated across a height step and a flawless DSM scores zero;
+    on the reference's cells the estimate is resampled (``resampling``) at the
+    reference's cell centres. ``surface`` says what the fine reference's
+    cells stand for when they are aggregated (:func:`reference_surface`):
+    ``"points"``, surface samples at their centres, or ``"columns"``,
+    flat-topped columns over their whole area, whose tops count in every
+    coarser cell they overlap (the simulator's scene: there it is the exact
+    highest point of each cell; with points, a roof that overlaps a cell by
+    less than half a reference cell would count as missing from it);
+    ``"auto"`` (default) reads the reference's tag.
     The alignment itself is always searched on the reference's cells. When a list is
     given as ``difference``, the aligned height difference (estimate minus
     reference, metres, NaN where not both) on the comparison grid is appended
@@ -839,12 +897,13 @@ def compare_dsm(
         raise ZedmapError(f"alignment must be one of {', '.join(ALIGN_MODES)}, not {align!r}")
     est = _Grid.of(estimate)
     ref = _Grid.of(reference)
+    surface = reference_surface(reference, surface)
     if cells not in ("auto", "reference"):
         raise ZedmapError(f"cells must be auto or reference, not {cells!r}")
     aggregated = False
     fine = reference
     if aggregate_reference and _same_crs(estimate.crs, reference.crs) and ref.cell < est.cell / 1.5:
-        reference = aggregate_max(reference, est.cell, like=estimate)
+        reference = aggregate_max(reference, est.cell, like=estimate, surface=surface)
         ref = _Grid.of(reference)
         aggregated = True
     if not est.valid.any():
@@ -942,8 +1001,8 @@ def compare_dsm(
             return x + dx, y + dy, z
 
         grid = _grid_of(estimate.transform, est.z.shape)
-        zr_raw = _reference_on_grid(fine, grid)
-        zr = zr_raw if align in ("none", "vertical") else _reference_on_grid(fine, grid, move)
+        zr_raw = _reference_on_grid(fine, grid, surface=surface)
+        zr = zr_raw if align in ("none", "vertical") else _reference_on_grid(fine, grid, move, surface)
         in_area = polygon_mask(poly, est.transform, est.z.shape)
         d_raw = (est.z - zr_raw)[est.valid & np.isfinite(zr_raw)]
         ref_valid = np.isfinite(zr)
@@ -989,6 +1048,7 @@ def compare_dsm(
         "reference_cell": ref.cell,
         "estimate_cell": est.cell,
         "reference_aggregated": aggregated,
+        "reference_surface": surface,
         "cells": "estimate" if on_estimate else "reference",
         "area": "convex hull of the estimate's valid cells" if isinstance(area, str) and area == "hull"
         else ("estimate's raster extent" if isinstance(area, str) else "given polygon"),

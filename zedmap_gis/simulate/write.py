@@ -205,10 +205,12 @@ def write_truth_rasters(truth: Path, scene: Scene) -> tuple[Path, Path]:
     """True DSM (float32, m above sea level) and true ortho (RGB uint8) as COGs."""
     g = scene.grid
     tags = {"zedmap_truth": "simulator", "cell_m": f"{g.cell:.6f}", "seed": str(scene.seed)}
+    # The scene is a height field of flat-topped columns, one per cell (what the renderer
+    # casts rays through): compare_dsm aggregates it by column overlap.
     dsm = write_cog(
         truth / "dsm.tif",
         Raster(scene.heights[None], g.transform, scene.crs, nodata=-9999.0,
-               band_names=("elevation",), tags=tags),
+               band_names=("elevation",), tags={**tags, "ZEDMAP_SURFACE": "columns"}),
         options=_FAST_DEFLATE,
     )
     albedo = scene.shade_albedo()
