@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from zedmap_gis.config import load_config
@@ -33,3 +34,18 @@ def test_real_windows_converge(dataset: str, tmp_path: Path) -> None:
         assert {"rmse_initial", "rmse_final", "iterations", "n_points", "seconds", "converged"} <= set(w)
     georef, stats = runner._solver.final_georef()
     assert stats["status"] == "ok" and 0.8 < georef.s < 1.25
+    # The cluster members outside the windows get PnP poses (their features matched at
+    # the lower member width); georeferenced, they sit as close to their GNSS fixes as
+    # the adjusted frames do.
+    clusters = {c.id: c for c in summary.clusters}
+    members = [f for w in summary.windows for f in clusters[w.cluster].frames if f not in w.poses]
+    if dataset == "toledo":  # Brighton's clusters are the windows themselves
+        assert len(members) >= 5
+    assert sum(len(w.localized) for w in summary.windows) >= 0.9 * len(members)
+
+    def gnss_residual(f: int, pose) -> float:
+        return float(np.hypot(*(georef.apply_pose(pose).C[:2] - runner.frames[f].position[:2])))
+
+    adjusted = [gnss_residual(f, p) for w in summary.windows for f, p in w.poses.items() if f not in w.fixed]
+    placed = [gnss_residual(f, p) for w in summary.windows for f, p in w.localized.items()]
+    assert not placed or max(placed) < max(adjusted) + 2.0, (placed, adjusted)

@@ -442,6 +442,15 @@ def test_feature_store_keypoints_exact_in_full_resolution(
     assert np.median(dist) < 0.15 and np.max(dist) < 0.35, (store.scales_of(0), dist)
     assert feats.colors is not None and feats.colors.shape == (len(feats.keypoints), 3)
     assert np.all(feats.colors[:, 0] > 100)  # sampled on the bright blobs
+    # A frame that only needs a PnP pose can be matched narrower (``max_width``); its
+    # keypoints are still full-resolution pixels, and a cached frame stays as it is.
+    capped = FeatureStore(BlobMatcher(), MatcherParams(downsample=downsample, min_width=0))
+    cap = store.matching_width(frame) - 40
+    small = capped.get(frame, max_width=cap)
+    assert capped.scale_of(0) == pytest.approx(cap / w, rel=0.01) and store.scale_of(0) > capped.scale_of(0)
+    dist, _ = cKDTree(centres).query(small.keypoints)
+    assert len(small.keypoints) == len(centres) and np.max(dist) < 0.35 * store.scale_of(0) / capped.scale_of(0)
+    assert capped.get(frame) is small and store.get(frame, max_width=cap) is feats
 
 
 # --------------------------------------------------------------------------

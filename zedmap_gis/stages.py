@@ -98,7 +98,9 @@ class BundleParams:
     tie-points already fix scale and orientation there, GNSS then only limits
     drift; 0 drops the priors in anchored windows); ``localize_members`` gives
     the cluster's frames outside the window a pose by PnP on the window's
-    tie-points (their GNSS fixes then also enter the georeference);
+    tie-points (their GNSS fixes then also enter the georeference), their
+    features matched at a width of at most ``member_width`` pixels (0 = the
+    window frames' matching width): only a PnP pose needs them;
     ``gimbal_sigma_deg`` the trust in the reported gimbal attitude (the
     gravity direction that fixes the reconstruction's tilt) and
     ``nadir_sigma_deg`` the assumed spread around straight down for frames
@@ -117,6 +119,7 @@ class BundleParams:
     min_inliers: int = 50
     anchored_prior_factor: float = 10.0
     localize_members: bool = True
+    member_width: int = 640
     gimbal_sigma_deg: float = 0.5
     nadir_sigma_deg: float = 3.0
 
@@ -127,6 +130,8 @@ class BundleParams:
             raise ValueError(f"held_anchor_frames must be 0 to 5, not {self.held_anchor_frames}")
         if self.refine_intrinsics not in ("auto", "none", "radial", "focal+radial"):
             raise ValueError("refine_intrinsics must be auto, none, radial or focal+radial")
+        if self.member_width < 0:
+            raise ValueError(f"member_width must be 0 or positive pixels, not {self.member_width}")
         if min(self.huber_px, self.gnss_sigma_xy, self.gnss_sigma_z, self.gimbal_sigma_deg,
                self.nadir_sigma_deg, self.max_reprojection_px) <= 0:
             raise ValueError("huber_px, GNSS/attitude sigmas and max_reprojection_px must be positive")

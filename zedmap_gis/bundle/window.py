@@ -494,7 +494,8 @@ class WindowSolver:
             if ref is None:
                 continue
             try:
-                fm, fr = self.store.get(frames[f]), self.store.get(frames[ref])
+                fm = self.store.get(frames[f], max_width=self.params.member_width or None)
+                fr = self.store.get(frames[ref])
                 matches = self.matcher.match(fm, fr)
             except Exception as exc:
                 self.log("member_unlocalized", frame=f, reason=str(exc))

@@ -102,8 +102,13 @@ class FeatureStore:
         cap = int(getattr(self.params, "max_width", 0) or 0)
         return min(w, cap) if cap > 0 else w
 
-    def get(self, frame: Frame) -> Features:
-        """Features of ``frame`` (keypoints in full-resolution pixels), computed once."""
+    def get(self, frame: Frame, max_width: int | None = None) -> Features:
+        """Features of ``frame`` (keypoints in full-resolution pixels), computed once.
+
+        ``max_width`` (pixels, optional) caps the matching width for this frame when
+        its features are computed now (a frame that only needs a PnP pose can be
+        matched at a lower resolution); features already in the store are returned
+        as they are, whatever their width (:meth:`scale_of` gives it)."""
         if frame.index < 0:
             raise ValueError(f"frame {frame.name} has no stream index (frame.index = -1)")
         with self._lock:
@@ -112,12 +117,14 @@ class FeatureStore:
                 entry = self._entries[frame.index] = _Entry()
         with entry.lock:
             if entry.features is None:
-                entry.features, entry.scale = self._compute(frame)
+                entry.features, entry.scale = self._compute(frame, max_width)
             return entry.features
 
-    def _compute(self, frame: Frame) -> tuple[Features, tuple[float, float]]:
+    def _compute(self, frame: Frame, max_width: int | None = None) -> tuple[Features, tuple[float, float]]:
         t0 = time.perf_counter()
         width = self.matching_width(frame)
+        if max_width is not None and max_width > 0:
+            width = min(width, int(max_width))
         if self.colors:
             rgb = load_rgb(frame.path, width=width)
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
