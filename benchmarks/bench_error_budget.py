@@ -112,10 +112,9 @@ def direct_dsm(sim: Any, frames: list[str], truth_depths: dict[str, Path], like:
     """The DSM of the true depth maps of ``frames`` with the true poses (max rule, CRS
     heights, metres) on the grid of the DSM ``like``, written to ``out``."""
     from zedmap_gis.io import read_raster, write_cog
-    from zedmap_gis.model import Raster
+    from zedmap_gis.model import Raster, pixel_ray_grid
     from zedmap_gis.products.dsm import MaxRaster
     from zedmap_gis.products.grid import Grid
-    from zedmap_gis.products.visibility import pixel_ray_grid
 
     ref = read_raster(like)
     t = ref.transform

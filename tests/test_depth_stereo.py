@@ -75,6 +75,24 @@ def _filled(dm, params: StereoParams) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------
+def test_ray_grid_is_shared_by_camera_geometry() -> None:
+    """The stereo backend and the products ask for the rays of a depth map's camera with
+    cameras that differ only in their ``source`` (the products' comes back from the depth
+    file): one grid, computed once, equal to ``pixel_rays`` at every pixel, read-only."""
+    from zedmap_gis.model import pixel_ray_grid
+
+    cam = CameraModel(width=160, height=120, fx=150.0, fy=150.0, cx=79.5, cy=59.5, k1=-0.08, k2=0.03,
+                      source="exif")
+    grid = StereoDepth().rays(cam)
+    again = pixel_ray_grid(dataclasses.replace(cam, source="depth", guessed=True))
+    assert grid.shape == (120, 160, 2) and again.shape == (120, 160, 3)
+    assert np.shares_memory(grid, again) and not again.flags.writeable
+    rng = np.random.default_rng(1)
+    uv = np.column_stack([rng.integers(0, 160, 50), rng.integers(0, 120, 50)])
+    np.testing.assert_allclose(again[uv[:, 1], uv[:, 0]], cam.pixel_rays(uv.astype(float)), atol=1e-6)
+    assert not np.shares_memory(pixel_ray_grid(dataclasses.replace(cam, k1=-0.07)), again)
+
+
 def test_registered_as_default_cpu_backend() -> None:
     from zedmap_gis.config import DEFAULT_IMPLEMENTATIONS
     from zedmap_gis.plugins import load_registry

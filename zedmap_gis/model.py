@@ -9,6 +9,7 @@ rotations ``R`` with camera centres ``C``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import uuid
 from collections.abc import Iterator
@@ -119,6 +120,35 @@ class CameraModel:
     def from_dict(cls, d: dict[str, Any]) -> CameraModel:
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
+
+
+
+def pixel_ray_grid(camera: CameraModel) -> np.ndarray:
+    """Undistorted rays (H, W, 3), z = 1, of every pixel centre of ``camera`` (read-only, float32).
+
+    The ray of pixel (u, v) is ``out[v, u]`` in the camera frame (undistorted
+    with :meth:`CameraModel.pixel_rays`). Memoised by the camera's geometry
+    (size, intrinsics and distortion, not its ``source``; 16 cameras,
+    about 10 MB each at 1024 x 768): the stereo backend builds it for a depth
+    map's camera, and the products' visibility filter and ortho ask again for
+    the same camera (every tile, every view)."""
+    return _ray_grid((camera.width, camera.height, float(camera.fx), float(camera.fy), float(camera.cx),
+                      float(camera.cy), float(camera.k1), float(camera.k2), float(camera.p1), float(camera.p2),
+                      float(camera.k3)))
+
+
+@functools.lru_cache(maxsize=16)
+def _ray_grid(geometry: tuple[Any, ...]) -> np.ndarray:
+    camera = CameraModel(*geometry)
+    h, w = camera.height, camera.width
+    uv = np.empty((h, w, 2))
+    uv[..., 0] = np.arange(w)[None, :]
+    uv[..., 1] = np.arange(h)[:, None]
+    rays = np.empty((h, w, 3), np.float32)
+    rays[..., :2] = camera.pixel_rays(uv.reshape(-1, 2))[:, :2].reshape(h, w, 2)
+    rays[..., 2] = 1.0
+    rays.setflags(write=False)
+    return rays
 
 
 @dataclass(frozen=True)

@@ -32,14 +32,13 @@ distorted pixel grid), processed one at a time.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ..model import CameraModel, PointCloud
+from ..model import PointCloud, pixel_ray_grid
 from .ortho import LocalView, view_extent
 
 REFINE_MODES = ("samples", "sample", "none")
@@ -324,24 +323,6 @@ def _test_view(
         st.best_rgb[g] = _colour(view, su, sv)
         return
     st.samples.append((gi[k], key_base + sv * w + su, _sample(view, su, sv, R, C), _colour(view, su, sv)))
-
-
-@functools.lru_cache(maxsize=16)
-def pixel_ray_grid(camera: CameraModel) -> np.ndarray:
-    """Undistorted rays (H, W, 3), z = 1, of every pixel centre of ``camera`` (read-only, float32).
-
-    Memoised by camera value (16 cameras, about 10 MB each at 1024 x 768): the
-    depth maps of a window share a camera, and every tile of the visibility
-    filter asks again for every view's grid."""
-    h, w = camera.height, camera.width
-    uv = np.empty((h, w, 2))
-    uv[..., 0] = np.arange(w)[None, :]
-    uv[..., 1] = np.arange(h)[:, None]
-    rays = np.empty((h, w, 3), np.float32)
-    rays[..., :2] = camera.pixel_rays(uv.reshape(-1, 2))[:, :2].reshape(h, w, 2)
-    rays[..., 2] = 1.0
-    rays.setflags(write=False)
-    return rays
 
 
 def _sample(view: LocalView, u: np.ndarray, v: np.ndarray, R: np.ndarray, C: np.ndarray) -> np.ndarray:

@@ -27,14 +27,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from zedmap_gis.model import CameraModel, DepthMap, DepthRequest, View
+from zedmap_gis.model import CameraModel, DepthMap, DepthRequest, View, pixel_ray_grid
 
 from .anchors import CleanAnchors, screen_anchors
 from .fill import fill_holes
 from .merge import check_against_anchors, merge_pairs, pair_scale, sample_at
 from .params import StereoParams
 from .range import DisparityRange, coarse_range, range_from_anchors
-from .rectify import PairGeometry, build_grids, pair_geometry, to_reference, undistorted_rays
+from .rectify import PairGeometry, build_grids, pair_geometry, to_reference
 from .sgm import SGMSettings, match_pair, refine_subpixel
 
 
@@ -66,10 +66,6 @@ def depth_edges(depth: np.ndarray, step: float, radius: int) -> np.ndarray:
     return edge > 0
 
 
-def _camera_key(camera: CameraModel) -> tuple[float, ...]:
-    return (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, *camera.dist.tolist())
-
-
 class StereoDepth:
     """The ``stereo`` depth model (see the module docstring); ``params`` is a
     :class:`StereoParams`, ``context`` the runner's stage context (optional)."""
@@ -83,17 +79,13 @@ class StereoDepth:
             speckle_window=p.speckle_window, speckle_range=p.speckle_range,
             lr_max_diff=p.lr_max_diff, mode=p.sgm_mode, border_margin=p.border_margin,
         )
-        self._rays: dict[tuple[float, ...], np.ndarray] = {}
 
     # ------------------------------------------------------------------
     def rays(self, camera: CameraModel) -> np.ndarray:
-        """Undistorted rays of every pixel of ``camera`` (cached: a flight has one camera)."""
-        key = _camera_key(camera)
-        if key not in self._rays:
-            if len(self._rays) > 4:
-                self._rays.clear()
-            self._rays[key] = undistorted_rays(camera)
-        return self._rays[key]
+        """Undistorted normalised coordinates (H, W, 2) of every pixel of ``camera``: the ray of
+        pixel (u, v) is ``(x, y, 1)`` with ``(x, y) = out[v, u]`` (a read-only view of the
+        core's memoised :func:`~zedmap_gis.model.pixel_ray_grid`, which the products reuse)."""
+        return pixel_ray_grid(camera)[..., :2]
 
     def _range(
         self, anchors: CleanAnchors, geom: PairGeometry, ref: View, nb: View, ref_gray: np.ndarray,

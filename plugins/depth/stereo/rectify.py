@@ -27,23 +27,6 @@ import numpy as np
 
 from zedmap_gis.model import CameraModel, View
 
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 12, 1e-10)
-
-
-def undistorted_rays(camera: CameraModel) -> np.ndarray:
-    """Undistorted normalised coordinates (H, W, 2) float32 of every pixel of ``camera``'s grid.
-
-    The ray of pixel (u, v) is ``(x, y, 1)`` in the camera frame with
-    ``(x, y) = out[v, u]``.
-    """
-    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float32), np.arange(camera.height, dtype=np.float32))
-    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-    if camera.has_distortion:
-        xy = cv2.undistortPoints(pts, camera.K, camera.dist, None, np.eye(3), np.eye(3), _UNDISTORT_CRITERIA)
-    else:
-        xy = np.stack([(pts[..., 0] - camera.cx) / camera.fx, (pts[..., 1] - camera.cy) / camera.fy], axis=-1)
-    return np.ascontiguousarray(xy.reshape(camera.height, camera.width, 2), dtype=np.float32)
-
 
 def border_pixels(camera: CameraModel, step: int = 8) -> np.ndarray:
     """Pixels (N, 2) along the border of ``camera``'s image, every ``step`` pixels."""
