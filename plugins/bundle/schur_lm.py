@@ -163,8 +163,11 @@ def solve_schur_lm(problem: BAProblem) -> BASolution:
             Ja[:, :, 6 * n_cam:] = J["intr"]
         Jb = J["point"]
         wr = w[:, None] * r
-        U = np.einsum("mia,mib->ab", w[:, None, None] * Ja, Ja)
-        ga = np.einsum("mia,mi->a", Ja, wr)
+        # The normal equations' blocks as BLAS products (einsum's generic loops were 2 % of a run).
+        wJa = w[:, None, None] * Ja
+        Ja2 = Ja.reshape(-1, na)
+        U = wJa.reshape(-1, na).T @ Ja2
+        ga = Ja2.T @ wr.reshape(-1)
         pr, pblocks = prior_terms(state)
         for res, (kind, i, blk) in zip(pr, pblocks):
             slot = cam_slot[i]
@@ -172,18 +175,18 @@ def solve_schur_lm(problem: BAProblem) -> BASolution:
             U[off:off + 3, off:off + 3] += blk.T @ blk
             ga[off:off + 3] += blk.T @ res
         if n_pts:
-            Vo = np.einsum("mia,mib->mab", w[:, None, None] * Jb, Jb).reshape(M, 9)
+            Vo = np.matmul((w[:, None, None] * Jb).transpose(0, 2, 1), Jb).reshape(M, 9)
             V = (agg @ Vo).reshape(n_pts, 3, 3)
-            gbo = np.einsum("mia,mi->ma", Jb, wr)
+            gbo = np.matmul(Jb.transpose(0, 2, 1), wr[:, :, None])[:, :, 0]
             gb = agg @ gbo
-            Wo = np.einsum("mia,mib->mab", w[:, None, None] * Ja, Jb).reshape(M, na * 3)
+            Wo = np.matmul(wJa.transpose(0, 2, 1), Jb).reshape(M, na * 3)
             W = (agg @ Wo).reshape(n_pts, na, 3)
         accepted = False
         for _ in range(20):
             dU = np.diag(U) + 1e-9
             Ud = U + lam * np.diag(dU)
             if n_pts:
-                dV = np.einsum("nii->ni", V) + 1e-9
+                dV = np.diagonal(V, axis1=1, axis2=2) + 1e-9
                 Vd = V + lam * (dV[:, :, None] * np.eye(3))
                 try:
                     Vinv = np.linalg.inv(Vd)
@@ -191,9 +194,10 @@ def solve_schur_lm(problem: BAProblem) -> BASolution:
                     lam *= nu
                     nu *= 2.0
                     continue
-                WV = np.einsum("nab,nbc->nac", W, Vinv)  # (n, na, 3)
-                S = Ud - np.einsum("nab,ncb->ac", WV, W)
-                rhs = -(ga - np.einsum("nab,nb->a", WV, gb))
+                WV = np.matmul(W, Vinv)  # (n, na, 3)
+                WV2 = WV.transpose(1, 0, 2).reshape(na, -1)
+                S = Ud - WV2 @ W.transpose(1, 0, 2).reshape(na, -1).T
+                rhs = -(ga - WV2 @ gb.reshape(-1))
             else:
                 S, rhs = Ud, -ga
             try:
@@ -202,7 +206,7 @@ def solve_schur_lm(problem: BAProblem) -> BASolution:
                 lam *= nu
                 nu *= 2.0
                 continue
-            db = np.einsum("nab,nb->na", Vinv, -gb - np.einsum("nab,a->nb", W, da)) if n_pts else None
+            db = np.matmul(Vinv, (-gb - np.matmul(W.transpose(0, 2, 1), da))[:, :, None])[:, :, 0] if n_pts else None
             # Decrease predicted by the (damped) quadratic model, in units of ``cost`` (= 2 F).
             pred = lam * float(dU @ (da * da)) - float(ga @ da)
             if n_pts:
