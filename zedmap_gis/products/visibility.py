@@ -277,38 +277,38 @@ def _test_view(
         return
     zf = z[front]
     gi = idx[front]
-    D = view.depth
-    # Nearest pixel.
+    D = view.depth.ravel()
+    # Nearest pixel (flat indices into the depth map; a NaN depth fails every comparison
+    # below, so unknown pixels never support and never see through).
     un = np.rint(u).astype(np.int64)
     vn = np.rint(v).astype(np.int64)
-    dn = D[vn, un]
+    kn = vn * w + un
+    dn = D[kn]
     err_n = np.abs(dn - zf)
-    err_n[~np.isfinite(err_n)] = np.inf
     ok_n = err_n <= support_tol
     # Best of the 2x2 neighbours (for points within a pixel of a depth edge in this view).
     u0 = np.floor(u).astype(np.int64)
     v0 = np.floor(v).astype(np.int64)
-    u1 = np.minimum(u0 + 1, w - 1)
-    v1 = np.minimum(v0 + 1, h - 1)
+    k00 = v0 * w + u0
+    du = np.where(u0 + 1 < w, 1, 0)
+    dv = np.where(v0 + 1 < h, w, 0)
     best = np.full(len(front), np.inf)
-    bu, bv = un.copy(), vn.copy()
-    for vi, ui in ((v0, u0), (v0, u1), (v1, u0), (v1, u1)):
-        dd = np.abs(D[vi, ui] - zf)
-        dd[~np.isfinite(dd)] = np.inf
+    bk = kn.copy()
+    for k in (k00, k00 + du, k00 + dv, k00 + dv + du):
+        dd = np.abs(D[k] - zf)
         better = dd < best
         best[better] = dd[better]
-        bu[better] = ui[better]
-        bv[better] = vi[better]
+        bk[better] = k[better]
     ok_any = ok_n | (best <= support_tol)
     st.supported[gi[ok_any]] = True
-    through = np.isfinite(dn) & (dn > zf + free_tol) & ~ok_any
+    through = (dn > zf + free_tol) & ~ok_any
     st.violated[gi[through]] = True
     if refine == "none" or not ok_any.any():
         return
     # This view's sample for each point it supports: the nearest pixel, else the best neighbour.
     k = np.nonzero(ok_any)[0]
-    su = np.where(ok_n[k], un[k], bu[k])
-    sv = np.where(ok_n[k], vn[k], bv[k])
+    sk = np.where(ok_n[k], kn[k], bk[k])
+    sv, su = np.divmod(sk, w)
     serr = np.where(ok_n[k], err_n[k], best[k])
     if refine == "sample":
         g = gi[k]
