@@ -122,7 +122,6 @@ class CameraModel:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
-
 def pixel_ray_grid(camera: CameraModel) -> np.ndarray:
     """Undistorted rays (H, W, 3), z = 1, of every pixel centre of ``camera`` (read-only, float32).
 

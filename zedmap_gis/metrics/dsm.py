@@ -778,6 +778,7 @@ def _reference_on_grid(reference: Raster, grid: Any, move: Any = None, surface: 
         # Unmoved, both north-up: the cells of the reference's columns and rows are
         # monotonic, so the maximum is two reductions over runs of the same cell.
         out = np.full(grid.shape, np.nan)
+        zfill = np.where(ref.valid, ref.z, -np.inf)  # once for every sample offset
         for oc, orow in offsets:
             c = np.floor((rt.c + rt.a * (np.arange(ref.z.shape[1]) + 0.5 + oc) - grid.x0) / grid.cell)
             r = np.floor((grid.y1 - (rt.f + rt.e * (np.arange(ref.z.shape[0]) + 0.5 + orow))) / grid.cell)
@@ -790,7 +791,7 @@ def _reference_on_grid(reference: Raster, grid: Any, move: Any = None, surface: 
             cb = np.flatnonzero(np.r_[True, np.diff(c) != 0])
             rb = np.flatnonzero(np.r_[True, np.diff(r) != 0])
             win = np.s_[kr[0]:kr[-1] + 1, kc[0]:kc[-1] + 1]
-            z = np.maximum.reduceat(np.where(ref.valid[win], ref.z[win], -np.inf), cb, axis=1)
+            z = np.maximum.reduceat(zfill[win], cb, axis=1)
             z = np.maximum.reduceat(z, rb, axis=0)
             z = np.where(np.isfinite(z), z, np.nan)
             ix = np.ix_(r[rb], c[cb])

@@ -316,13 +316,13 @@ def _test_view(
         better = (near & ~st.best_near[g]) | ((near == st.best_near[g]) & (serr < st.best_err[g]))
         if not better.any():
             return
-        k, su, sv, serr, g, near = k[better], su[better], sv[better], serr[better], g[better], near[better]
+        sk, su, sv, serr, g, near = sk[better], su[better], sv[better], serr[better], g[better], near[better]
         st.best_err[g], st.best_near[g] = serr, near
-        st.best_key[g] = key_base + sv * w + su
+        st.best_key[g] = key_base + sk
         st.best_pt[g] = _sample(view, su, sv, R, C)
         st.best_rgb[g] = _colour(view, su, sv)
         return
-    st.samples.append((gi[k], key_base + sv * w + su, _sample(view, su, sv, R, C), _colour(view, su, sv)))
+    st.samples.append((gi[k], key_base + sk, _sample(view, su, sv, R, C), _colour(view, su, sv)))
 
 
 def _sample(view: LocalView, u: np.ndarray, v: np.ndarray, R: np.ndarray, C: np.ndarray) -> np.ndarray:
