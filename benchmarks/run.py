@@ -249,6 +249,11 @@ def exp_backends(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
     return rows
 
 
+def _at_stream_end(reason: str) -> bool:
+    """True for a cluster closed by the stream's pause or end (``"pause"``, ``"overlap+end"``...)."""
+    return "end" in reason or "pause" in reason
+
+
 def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
     rows = []
     for name in args.stream_datasets:
@@ -286,17 +291,22 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
         for e in events:
             if e["event"] == "frame_ingested":
                 last_frame = e["name"]
-            elif e["event"] == "cluster_closed" and last_frame is not None and "end" not in e["reason"]:
-                # (a cluster closed by the end of the stream waits for the idle timeout: left out)
+            elif e["event"] == "cluster_closed" and last_frame is not None and not _at_stream_end(e["reason"]):
+                # (a cluster closed by the stream's pause or end waits for the pause time or
+                # the idle timeout after its last frame, not for a next frame: left out)
                 closed_by[e["cluster"]] = last_frame
         # A cluster is fused when its last depth map is (one per cluster by default).
         fused_at: dict[int, float] = {}
         for e in events:
             if e["event"] == "depth_done":
                 fused_at[e["cluster"]] = max(fused_at.get(e["cluster"], 0.0), wall0 + e["t"])
-        # The stream's last cluster closes only when the idle timeout ends the watch:
-        # its frames' latency measures that setting, so it is also reported without them.
-        end_clusters = {e["cluster"] for e in events if e["event"] == "cluster_closed" and "end" in e["reason"]}
+        # The stream's last cluster closes only when the watch sees the stream pause (a few
+        # frame intervals without a frame) or end (the idle timeout): its frames' latency
+        # measures that setting, so it is also reported without them.
+        end_clusters = {e["cluster"] for e in events
+                        if e["event"] == "cluster_closed" and _at_stream_end(e["reason"])}
+        paused_clusters = sorted(e["cluster"] for e in events
+                                 if e["event"] == "cluster_closed" and "pause" in e["reason"])
         lat, lat_live, lag = [], [], []
         for cluster, done in fused_at.items():
             for i in cluster_frames.get(cluster, []):
@@ -308,7 +318,8 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
             if closed_by.get(cluster) in arrivals:
                 lag.append(done - arrivals[closed_by[cluster]])
         row = {"experiment": "streaming", "dataset": name, "interval_s": args.interval, "frames": len(frames),
-               "frames_fused": len(lat), "clusters_fused": len(lag), "peak_rss_mib": peak / 2**20,
+               "frames_fused": len(lat), "clusters_fused": len(fused_at), "clusters_closed_by_pause": paused_clusters,
+               "peak_rss_mib": peak / 2**20,
                "returncode": proc.returncode, "stderr_tail": err[-1500:]}
 
         def pct(v: list[float], q: float) -> float:
@@ -439,7 +450,8 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
     st = [r for r in rows if r["experiment"] == "streaming" and "latency_p95_s" in r]
     if st:
         lines += ["| streaming | interval s | frames fused | frame latency median / p95 s | p95 / interval "
-                  "| without the last cluster (closed by the idle timeout): median / p95 s, p95 / interval "
+                  "| without the last cluster (closed by the pause or the idle timeout): "
+                  "median / p95 s, p95 / interval "
                   "| lag after the cluster's last frame median / p95 s |", "|---|---|---|---|---|---|---|"]
         for r in st:
             live = (f"{r['latency_excl_end_median_s']:.1f} / {r['latency_excl_end_p95_s']:.1f}, "

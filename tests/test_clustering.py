@@ -152,3 +152,39 @@ def test_unknown_height_grows_to_the_cap() -> None:
     out += cl.flush()
     assert [len(c.frames) for c in out] == [6, 7]
     assert out[0].reason == "max_frames" and out[1].reason == "max_frames+end"
+
+
+def test_a_pause_maps_the_open_cluster_and_the_stream_goes_on() -> None:
+    frames = serpentine(strips=2)
+    cl = Clusterer(height_of=lambda f: 100.0)
+    out = []
+    for f in frames[:7]:
+        out += cl.push(f)
+    # Frame 5 closed [0..4] on overlap; it is held until the next cluster has three frames.
+    assert out == []
+    paused = cl.pause()
+    # The two-frame tail [5, 6] joins the held cluster, as at a strip end: no lone window.
+    assert [c.frames for c in paused] == [[0, 1, 2, 3, 4, 5, 6]]
+    assert paused[0].reason == "overlap+pause" and paused[0].window == [2, 3, 4]
+    assert cl.pause() == []  # nothing open: a second pause closes nothing
+    out = list(paused)
+    for f in frames[7:]:
+        out += cl.push(f)
+    out += cl.flush()
+    # After the pause the strip goes on in new clusters, numbered on.
+    assert [c.id for c in out] == list(range(len(out)))
+    assert out[1].frames[0] == 7 and out[1].reason == "turn"
+    assert sorted(i for c in out for i in c.frames) == list(range(len(frames)))
+    for c in out:
+        assert len({float(frames[i].position[0]) for i in c.frames}) == 1  # no cluster spans strips
+
+
+def test_a_pause_right_after_a_closure_emits_both_clusters() -> None:
+    frames = serpentine(strips=1)
+    cl = Clusterer(height_of=lambda f: 100.0)
+    out = []
+    for f in frames[:8]:
+        out += cl.push(f)
+    assert [c.frames for c in out] == [[0, 1, 2, 3, 4]]  # released once [5, 6, 7] has three frames
+    paused = cl.pause()
+    assert [(c.frames, c.reason) for c in paused] == [([5, 6, 7], "pause")]

@@ -105,3 +105,104 @@ def test_watch_finalizes_on_interrupt(tmp_path: Path, signame: str) -> None:
     assert "interrupted" in stderr
     summary = json.loads((out / "run_summary.json").read_text())
     assert summary["frames_used"] == 4 and len(summary["clusters"]) >= 1
+
+
+def test_watch_source_announces_a_pause_once_nothing_is_written(tmp_path: Path) -> None:
+    """PAUSE comes once no frame has come, and no file been written to, for the pause time;
+    never while a slow copy is still growing, and a stale half-written file does not block it."""
+    import threading
+
+    from plugins.sources.watch import WatchParams, WatchSource
+    from zedmap_gis.stages import PAUSE
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for i in range(7):
+        write_jpeg(src / f"IMG_{i:03d}.jpg", size=(64, 48), seed=i)
+    live = tmp_path / "incoming"
+    live.mkdir()
+    params = WatchParams(poll_seconds=0.05, settle_seconds=0.1, idle_timeout=3.0,
+                         pause_intervals=3.0, pause_min_seconds=0.8)
+    source = WatchSource(params)
+    marks: dict[str, float] = {}
+
+    def copy(i: int) -> None:
+        (live / f"IMG_{i:03d}.jpg").write_bytes((src / f"IMG_{i:03d}.jpg").read_bytes())
+
+    def writer() -> None:
+        for i in range(4):
+            copy(i)
+            time.sleep(0.15)
+        # A slow copy, growing for 1.5 s: longer than the pause time, but not a pause.
+        data = (src / "IMG_004.jpg").read_bytes()
+        with open(live / "IMG_004.jpg", "wb") as fh:
+            for k in range(5):
+                fh.write(data[k * len(data) // 6:(k + 1) * len(data) // 6])
+                fh.flush()
+                time.sleep(0.3)
+            fh.write(data[5 * len(data) // 6:])
+        marks["slow_done"] = time.monotonic()
+        time.sleep(1.6)  # the drone has landed
+        copy(5)
+        time.sleep(0.15)
+        copy(6)
+        (live / "IMG_999.jpg").write_bytes(data[: len(data) // 3])  # a copy that never finishes
+        marks["last"] = time.monotonic()
+
+    thread = threading.Thread(target=writer, daemon=True)
+    thread.start()
+    items, when = [], []
+    for item in source.paths(live):
+        items.append(item if item is PAUSE else item.name)
+        when.append(time.monotonic())
+    thread.join()
+    names = [f"IMG_{i:03d}.jpg" for i in range(7)]
+    assert items == [*names[:5], PAUSE, *names[5:], PAUSE]
+    first, second = (t for it, t in zip(items, when, strict=True) if it is PAUSE)
+    assert first - marks["slow_done"] >= 0.8  # the pause time after the slow copy's end
+    assert first < marks["last"]
+    assert second - marks["last"] >= 0.8
+    assert second - marks["last"] < 3.0  # before the idle timeout, despite IMG_999
+    assert source.pause_after([0.0, 2.0, 4.0, 6.5]) == 6.0  # 3 x the median interval
+    assert WatchSource(WatchParams(pause_intervals=0)).pause_after([0.0, 2.0]) is None
+
+
+def test_watch_maps_the_open_cluster_when_the_stream_pauses(tmp_path: Path) -> None:
+    """The frames before a pause are clustered at the pause, not at the idle timeout; frames
+    after it go on in a new cluster."""
+    src = tmp_path / "src"
+    src.mkdir()
+    t0 = datetime(2024, 5, 1, 12)
+    for i in range(10):
+        write_jpeg(src / f"IMG_{i:03d}.jpg", size=(320, 240), lat=47.07 + i * 15 / 111_200,
+                   time=t0 + timedelta(seconds=2 * i), seed=i)
+    live = tmp_path / "incoming"
+    live.mkdir()
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [ZEDMAP, "watch", str(live), "-o", str(out), "--stop-after", "clusters", "--flight-height", "60",
+         "--idle-timeout", "5", "--poll", "0.1", "--pause-intervals", "3",
+         "--set", "frame_source.pause_min_seconds=1.5", "--set", "frame_source.settle_seconds=0.2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        for i in range(10):
+            (live / f"IMG_{i:03d}.jpg").write_bytes((src / f"IMG_{i:03d}.jpg").read_bytes())
+            time.sleep(4.0 if i == 6 else 0.3)
+        _stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    events = [json.loads(line) for line in (out / "run_log.jsonl").read_text().splitlines()]
+    ingested = {e["index"]: e["t"] for e in events if e["event"] == "frame_ingested"}
+    closed = [e for e in events if e["event"] == "cluster_closed"]
+    paused = [e for e in events if e["event"] == "stream_paused"]
+    assert len(paused) == 2  # after frame 6 and after frame 9
+    at_pause = [c for c in closed if c["reason"].endswith("pause")]
+    assert at_pause and at_pause[0]["frames"][-1] == 6
+    # Closed within the pause time (+ polling) of the last frame, long before the frame after it.
+    assert 1.5 <= at_pause[0]["t"] - ingested[6] < 3.5
+    assert at_pause[0]["t"] < ingested[7]
+    assert sorted(i for c in closed for i in c["frames"]) == list(range(10))
+    assert all(min(c["frames"]) > 6 for c in closed if c["t"] > ingested[7])

@@ -14,7 +14,10 @@ the next strip overlap the previous strip's sideways, but a BA window across
 a turn would mix two strips. A strip's short tail (one or two frames
 after the last overlap closure) joins the cluster before it. Clusters are
 emitted as soon as they are complete (:meth:`Clusterer.push`), at most two
-frames later, never at the end of the stream.
+frames later, never at the end of the stream. A live stream that pauses (no
+new frame for a while: the drone lands, hovers or changes battery) closes
+the open cluster at once (:meth:`Clusterer.pause`) instead of waiting for
+frames that may never come.
 """
 
 from __future__ import annotations
@@ -324,14 +327,25 @@ class Clusterer:
             out.extend(self._closed(self._close("max_frames")))
         return out
 
-    def flush(self) -> list[Cluster]:
-        """Close the open cluster at the end of the stream."""
+    def pause(self, reason: str = "pause") -> list[Cluster]:
+        """Close the open cluster now: the stream has paused (``"pause"``) or ended (``"end"``).
+
+        Handled like the end of a strip: a held overlap closure is emitted,
+        with the open cluster merged into it when that has fewer than three
+        frames. A frame that comes after a pause opens a new cluster, with its
+        own direction of travel (the drone may go on elsewhere).
+        """
         out: list[Cluster] = []
         if self._pending_first is not None:
             out.extend(self._add(self._pending_first, None))
             self._pending_first = None
-        out.extend(self._closed(self._close("end")))
+        out.extend(self._closed(self._close(reason)))
         if self._held is not None:
             out.append(self._emit(self._held))
             self._held = None
+        self._cluster_dir = None
         return out
+
+    def flush(self) -> list[Cluster]:
+        """Close the open cluster at the end of the stream."""
+        return self.pause("end")

@@ -40,7 +40,9 @@ def zedmap_gis_frame_sources() -> list[Implementation]:
     """Frame sources (protocol :class:`~zedmap_gis.stages.FrameSource`).
 
     A source yields image paths in processing order: a folder read once
-    (``folder``) or watched for new files (``watch``).
+    (``folder``) or watched for new files (``watch``). A live source may
+    yield :data:`~zedmap_gis.stages.PAUSE` when no new frame has come for a
+    while; the open cluster is then mapped at once.
     """
 
 

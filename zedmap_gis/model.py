@@ -309,7 +309,8 @@ class Cluster:
     clusters of one or two frames); ``middle`` is the frame that gets a depth
     map. ``footprints`` holds the ground polygons (shapely, world metres)
     used to decide the cluster, keyed by frame index; ``reason`` says why the
-    cluster closed (``"overlap"``, ``"turn"``, ``"triple"``, ``"max_frames"``, ``"end"``).
+    cluster closed (``"overlap"``, ``"turn"``, ``"triple"``, ``"max_frames"``, ``"end"``, or
+    ``"pause"`` when a live stream paused; a merged strip tail gives ``"overlap+turn"`` etc.).
     """
 
     id: int

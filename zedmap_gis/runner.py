@@ -37,7 +37,7 @@ from .model import CameraModel, Cluster, Frame, GnssFix, LocalFrame, WindowResul
 from .plugins import Registry
 from .progress import Progress, silent
 from .runlog import RunLog
-from .stages import StageContext
+from .stages import StageContext, StreamPause
 
 logger = logging.getLogger("zedmap_gis")
 
@@ -379,6 +379,22 @@ class Runner:
         self._collect_finished()
         return closed
 
+    def pause(self) -> list[Cluster]:
+        """The stream has paused (a live source yielded :data:`~zedmap_gis.stages.PAUSE`:
+        no new frame for a while). Close the open cluster now and process it, as at the
+        end of a strip, instead of waiting for frames that may never come; a frame that
+        comes later opens a new cluster. Returns the clusters it closed (already processed)."""
+        if self._finished:
+            raise ZedmapError("this run has already finished")
+        t = time.monotonic()
+        closed = self.clusterer.pause()
+        self.timer.add("clustering", time.monotonic() - t)
+        self.log("stream_paused", clusters=[c.id for c in closed])
+        for cluster in closed:
+            self._process_cluster(cluster)
+        self._collect_finished()
+        return closed
+
     def _process_cluster(self, cluster: Cluster) -> None:
         self.clusters.append(cluster)
         self.log(
@@ -586,12 +602,15 @@ class Runner:
         if self.stop_after in ("depth", "all"):
             self.progress.start("depth", None, "depth maps")
 
-    def run(self, paths: Iterable[Path], total: int | None = None) -> RunSummary:
-        """Feed every path, then finish."""
+    def run(self, paths: Iterable[Path | StreamPause], total: int | None = None) -> RunSummary:
+        """Feed every path (a :data:`~zedmap_gis.stages.PAUSE` among them pauses), then finish."""
         self.progress.start("frames", total, "frames")
         self.start_progress()
         try:
             for p in paths:
+                if isinstance(p, StreamPause):
+                    self.pause()
+                    continue
                 self.feed(p)
                 self.progress.update("frames", 1, Path(p).name)
         finally:

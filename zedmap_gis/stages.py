@@ -272,11 +272,29 @@ class StageContext:
 # --------------------------------------------------------------------------
 # Stage protocols
 # --------------------------------------------------------------------------
+class StreamPause:
+    """The marker a live frame source yields when its stream pauses: no new frame has come
+    (and none is being written) for a while. The runner then maps the frames so far
+    (:meth:`zedmap_gis.runner.Runner.pause`) instead of waiting for frames that may never
+    come. Use the one instance :data:`PAUSE`."""
+
+    def __repr__(self) -> str:
+        return "PAUSE"
+
+
+#: The one :class:`StreamPause` marker.
+PAUSE = StreamPause()
+
+
 @runtime_checkable
 class FrameSource(Protocol):
-    """Yields image paths in processing order, as they become available."""
+    """Yields image paths in processing order, as they become available.
 
-    def paths(self, root: Path) -> Iterator[Path]: ...
+    A live source may also yield :data:`PAUSE` between paths when its stream
+    pauses (once per pause); a source that reads a finished folder never does.
+    """
+
+    def paths(self, root: Path) -> Iterator[Path | StreamPause]: ...
 
 
 @runtime_checkable
@@ -400,6 +418,7 @@ def anchors_in(anchors: Anchors, camera: CameraModel, full_width: int) -> Anchor
 
 __all__ = [
     "BASE_PARAMS",
+    "PAUSE",
     "STAGES",
     "BAProblem",
     "BASolution",
@@ -417,6 +436,7 @@ __all__ = [
     "Matcher",
     "MatcherParams",
     "StageContext",
+    "StreamPause",
     "Writer",
     "WriterParams",
 ]

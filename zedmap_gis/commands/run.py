@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from ..plugins import load_registry
@@ -41,6 +42,6 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     source = registry.create("frame_source", src_cfg.name, src_cfg.params, None)
     paths = list(source.paths(args.images))  # errors on an empty folder before any output
     runner = Runner(cfg, registry, args.output, progress=progress, stop_after=args.stop_after)
-    summary = runner.run(paths, total=len(paths))
+    summary = runner.run(paths, total=sum(1 for p in paths if isinstance(p, Path)))
     print_summary(summary, args.quiet)
     return 0

@@ -10,6 +10,7 @@ from typing import Any
 from ..plugins import load_registry
 from ..progress import Progress
 from ..runner import Runner
+from ..stages import StreamPause
 from ._pipeline_args import add_pipeline_args, config_from_args, print_summary
 
 
@@ -21,6 +22,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         description=(
             "Watch a folder and process each new image once its write has finished. Clusters are "
             "processed as soon as they close; DSM/ortho previews are rewritten every few clusters. "
+            "When no new frame has come for a few frame intervals (--pause-intervals), the open "
+            "cluster is mapped at once; frames that come later start a new one. "
             "Ends after --idle-timeout seconds without a new frame, or on Ctrl-C, and then "
             "finalizes the products."
         ),
@@ -34,6 +37,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     add_pipeline_args(p)
     p.add_argument("--idle-timeout", type=float, default=None,
                    help="seconds without a new frame before finishing (0 = until Ctrl-C; default 60)")
+    p.add_argument("--pause-intervals", type=float, default=None,
+                   help="map the open cluster once no new frame has come for this many frame intervals "
+                        "(at least frame_source.pause_min_seconds; 0 = only at the end; default 3)")
     p.add_argument("--poll", type=float, default=None, help="seconds between folder scans")
     p.set_defaults(func=run)
 
@@ -42,6 +48,8 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     registry = load_registry()
     if args.idle_timeout is not None:
         args.set.append(f"frame_source.idle_timeout={args.idle_timeout}")
+    if args.pause_intervals is not None:
+        args.set.append(f"frame_source.pause_intervals={args.pause_intervals}")
     if args.poll is not None:
         args.set.append(f"frame_source.poll_seconds={args.poll}")
     cfg = config_from_args(args, registry, source="watch")
@@ -54,6 +62,10 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     previous = _stop_on_sigterm()
     try:
         for path in source.paths(args.images):
+            if isinstance(path, StreamPause):
+                # No new frame for a while: map the open cluster now (the flight may be over).
+                runner.pause()
+                continue
             runner.feed(path)
             progress.update("frames", 1, path.name)
     except KeyboardInterrupt:
