@@ -8,6 +8,7 @@ import sys
 import time
 from datetime import datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 import pytest
 from synthetic_images import write_jpeg
@@ -15,22 +16,30 @@ from synthetic_images import write_jpeg
 ZEDMAP = str(Path(sys.executable).with_name("zedmap"))
 
 
+def _strip(folder: Path, n: int) -> None:
+    """``n`` frames of a straight strip northwards, 15 m apart, 2 s apart, in ``folder``."""
+    folder.mkdir()
+    t0 = datetime(2024, 5, 1, 12)
+    for i in range(n):
+        write_jpeg(folder / f"IMG_{i:03d}.jpg", size=(320, 240), lat=47.07 + i * 15 / 111_200,
+                   time=t0 + timedelta(seconds=2 * i), seed=i)
+
+
+def _watch(live: Path, out: Path, *extra: str, **popen: Any) -> subprocess.Popen:
+    """``zedmap watch`` of ``live`` up to the clusters (60 m above ground), in the background."""
+    return subprocess.Popen(
+        [ZEDMAP, "watch", str(live), "-o", str(out), "--stop-after", "clusters", "--flight-height", "60", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen,
+    )
+
+
 def test_watch_processes_frames_as_they_arrive(tmp_path: Path) -> None:
     src = tmp_path / "src"
-    src.mkdir()
-    t0 = datetime(2024, 5, 1, 12)
-    for i in range(7):
-        # A straight strip northwards, 15 m apart: 60 m above ground.
-        write_jpeg(src / f"IMG_{i:03d}.jpg", size=(320, 240), lat=47.07 + i * 15 / 111_200,
-                   time=t0 + timedelta(seconds=2 * i), seed=i)
+    _strip(src, 7)
     live = tmp_path / "incoming"
     live.mkdir()
     out = tmp_path / "out"
-    proc = subprocess.Popen(
-        [ZEDMAP, "watch", str(live), "-o", str(out), "--stop-after", "clusters", "--flight-height", "60",
-         "--idle-timeout", "4", "--poll", "0.2"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
+    proc = _watch(live, out, "--idle-timeout", "4", "--poll", "0.2")
     try:
         for i in range(7):
             data = (src / f"IMG_{i:03d}.jpg").read_bytes()
@@ -71,16 +80,10 @@ def test_watch_finalizes_on_interrupt(tmp_path: Path, signame: str) -> None:
     import signal
 
     live = tmp_path / "incoming"
-    live.mkdir()
-    t0 = datetime(2024, 5, 1, 12)
-    for i in range(4):
-        write_jpeg(live / f"IMG_{i:03d}.jpg", size=(320, 240), lat=47.07 + i * 15 / 111_200,
-                   time=t0 + timedelta(seconds=2 * i), seed=i)
+    _strip(live, 4)
     out = tmp_path / "out"
-    proc = subprocess.Popen(
-        [ZEDMAP, "watch", str(live), "-o", str(out), "--stop-after", "clusters", "--flight-height", "60",
-         "--idle-timeout", "0", "--poll", "0.2"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    proc = _watch(
+        live, out, "--idle-timeout", "0", "--poll", "0.2",
         # A test run started in the background (``pytest &``) ignores SIGINT, and a child
         # inherits that: give it the default, as an interactive terminal would.
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
@@ -171,20 +174,12 @@ def test_watch_maps_the_open_cluster_when_the_stream_pauses(tmp_path: Path) -> N
     """The frames before a pause are clustered at the pause, not at the idle timeout; frames
     after it go on in a new cluster."""
     src = tmp_path / "src"
-    src.mkdir()
-    t0 = datetime(2024, 5, 1, 12)
-    for i in range(10):
-        write_jpeg(src / f"IMG_{i:03d}.jpg", size=(320, 240), lat=47.07 + i * 15 / 111_200,
-                   time=t0 + timedelta(seconds=2 * i), seed=i)
+    _strip(src, 10)
     live = tmp_path / "incoming"
     live.mkdir()
     out = tmp_path / "out"
-    proc = subprocess.Popen(
-        [ZEDMAP, "watch", str(live), "-o", str(out), "--stop-after", "clusters", "--flight-height", "60",
-         "--idle-timeout", "5", "--poll", "0.1", "--pause-intervals", "3",
-         "--set", "frame_source.pause_min_seconds=1.5", "--set", "frame_source.settle_seconds=0.2"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
+    proc = _watch(live, out, "--idle-timeout", "5", "--poll", "0.1", "--pause-intervals", "3",
+                  "--set", "frame_source.pause_min_seconds=1.5", "--set", "frame_source.settle_seconds=0.2")
     try:
         for i in range(10):
             (live / f"IMG_{i:03d}.jpg").write_bytes((src / f"IMG_{i:03d}.jpg").read_bytes())
