@@ -943,6 +943,7 @@ def test_runner_preview_hook(tmp_path: Path) -> None:
     fake = SimpleNamespace(
         config=SimpleNamespace(products=SimpleNamespace(preview_every=2, dsm_cell=0.0)),
         live_previews=False, stages={"fuser": fuser}, _depth_records=[], _previews_done=0, _maps_done=0,
+        _preview_at=None, _maps_previewed=0,
         _count_lock=threading.Lock(), _preview_lock=threading.Lock(), _preview_mosaic=None,
         _fuse_lock=threading.Lock(), _solver=None, out_dir=tmp_path,
         local_frame=LocalFrame(crs=None, origin=np.zeros(3), georeferenced=False, metric=True),
@@ -967,6 +968,15 @@ def test_runner_preview_hook(tmp_path: Path) -> None:
     assert events == ["preview_written"]
     Runner._maybe_write_previews(fake)  # same count: no rewrite
     assert events == ["preview_written"]
+    # A pause asked for a preview once 3 maps are fused, though 3 // preview_every is still 1.
+    fake._preview_at = 3
+    Runner._maybe_write_previews(fake)
+    assert events == ["preview_written"]  # the third map is not fused yet
+    fake._maps_done = 3
+    Runner._maybe_write_previews(fake)
+    assert events == ["preview_written"] * 2 and fake._preview_at is None
+    Runner._maybe_write_previews(fake)
+    assert events == ["preview_written"] * 2
 
 
 def test_plugins_registered() -> None:

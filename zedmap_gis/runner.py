@@ -182,6 +182,9 @@ class Runner:
         self._finished = False
         self.live_previews = False  # set by ``zedmap watch``: rewrite DSM/ortho previews while mapping
         self._previews_done = 0
+        self._maps_submitted = 0  # depth maps handed to the executor
+        self._preview_at: int | None = None  # a preview is due once this many maps are fused (a pause)
+        self._maps_previewed = 0  # fused maps drawn in the last preview
         self._maps_done = 0  # depth maps fused (any thread)
         self._count_lock = threading.Lock()
         self._preview_lock = threading.Lock()
@@ -392,7 +395,13 @@ class Runner:
         self.log("stream_paused", clusters=[c.id for c in closed])
         for cluster in closed:
             self._process_cluster(cluster)
+        with self._count_lock:
+            if self.live_previews and self._maps_submitted > self._maps_previewed:
+                # The user may be waiting for the whole map so far (a landing, a battery
+                # change): a preview once every map made before the pause is fused.
+                self._preview_at = self._maps_submitted
         self._collect_finished()
+        self._maybe_write_previews()
         return closed
 
     def _process_cluster(self, cluster: Cluster) -> None:
@@ -478,6 +487,8 @@ class Runner:
         executor = self.stages["executor"]
         sc = self.config.depth_model
         which = depth_frames(cluster, result, self._depth_frames_mode)
+        with self._count_lock:
+            self._maps_submitted += len(which)
         if getattr(executor, "in_process", True):
             return [executor.submit(self._depth_task, cluster, result, f) for f in which]
         from .tasks import predict_depth
@@ -547,7 +558,8 @@ class Runner:
         self._futures = remaining
 
     def _maybe_write_previews(self) -> None:
-        """Live ``preview_dsm.tif``/``preview_ortho.tif`` every ``products.preview_every`` fused clusters.
+        """Live ``preview_dsm.tif``/``preview_ortho.tif`` every ``products.preview_every`` fused clusters,
+        and once the maps made before a pause of the stream are fused (:meth:`pause`).
 
         Only with :attr:`live_previews` (``zedmap watch``); the fuser's snapshot is
         taken under the fusion lock; files are replaced atomically; a failure is
@@ -562,10 +574,15 @@ class Runner:
             return
         try:
             with self._count_lock:
-                due = self._maps_done // every
-            if due <= self._previews_done:
+                done = self._maps_done
+                paused = self._preview_at is not None and done >= self._preview_at
+                if paused:
+                    self._preview_at = None
+            due = done // every
+            if due <= self._previews_done and not paused:
                 return
             self._previews_done = due
+            self._maps_previewed = done
             self._write_previews()
         finally:
             self._preview_lock.release()

@@ -23,7 +23,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
             "Watch a folder and process each new image once its write has finished. Clusters are "
             "processed as soon as they close; DSM/ortho previews are rewritten every few clusters. "
             "When no new frame has come for a few frame intervals (--pause-intervals), the open "
-            "cluster is mapped at once; frames that come later start a new one. "
+            "cluster is mapped at once and the previews then show every frame so far; frames that "
+            "come later start a new cluster. "
             "Ends after --idle-timeout seconds without a new frame, or on Ctrl-C, and then "
             "finalizes the products."
         ),
