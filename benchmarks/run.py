@@ -268,6 +268,8 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
         live.mkdir(parents=True)
         extra = ["--width", str(args.width), "--idle-timeout", str(max(10.0, 4 * args.interval)),
                  "--poll", "0.2", "--set", "frame_source.settle_seconds=0.3"]
+        for kv in args.stream_set:
+            extra += ["--set", kv]
         cli = pipeline_args({**inp, "images": live}, out, extra)
         cli[0] = "watch"
         proc = subprocess.Popen([ZEDMAP, *cli], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -318,6 +320,7 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
             if closed_by.get(cluster) in arrivals:
                 lag.append(done - arrivals[closed_by[cluster]])
         row = {"experiment": "streaming", "dataset": name, "interval_s": args.interval, "frames": len(frames),
+               "overrides": list(args.stream_set),
                "frames_fused": len(lat), "clusters_fused": len(fused_at), "clusters_closed_by_pause": paused_clusters,
                "peak_rss_mib": peak / 2**20,
                "returncode": proc.returncode, "stderr_tail": err[-1500:]}
@@ -503,6 +506,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=",".join(EXPERIMENTS), help="experiments, comma separated")
     ap.add_argument("--datasets", default="sim,toledo,brighton_beach")
     ap.add_argument("--stream-datasets", default="toledo")
+    ap.add_argument("--stream-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config override for the streaming runs (repeatable)")
     ap.add_argument("--backend-dataset", default="toledo")
     ap.add_argument("--width", type=int, default=1024, help="processing width (pixels)")
     ap.add_argument("--interval", type=float, default=2.0, help="seconds between frames when streaming")

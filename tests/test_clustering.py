@@ -188,3 +188,26 @@ def test_a_pause_right_after_a_closure_emits_both_clusters() -> None:
     assert [c.frames for c in out] == [[0, 1, 2, 3, 4]]  # released once [5, 6, 7] has three frames
     paused = cl.pause()
     assert [(c.frames, c.reason) for c in paused] == [([5, 6, 7], "pause")]
+
+
+def test_without_the_hold_clusters_are_emitted_as_they_close() -> None:
+    frames = serpentine(strips=2)
+    held = Clusterer(height_of=lambda f: 100.0)
+    eager = Clusterer(height_of=lambda f: 100.0, hold_for_tail=False)
+    out_held, out_eager, emitted_at = [], [], {}
+    for f in frames:
+        out_held += held.push(f)
+        for c in eager.push(f):
+            emitted_at[c.id] = f.index
+            out_eager.append(c)
+    out_held += held.flush()
+    out_eager += eager.flush()
+    # [0..4] leaves with frame 5, the frame that closed it, not two frames later.
+    assert out_eager[0].frames == [0, 1, 2, 3, 4] and emitted_at[0] == 5
+    # The strip's two-frame tail [10, 11] is a cluster of its own, closed by the turn.
+    assert [c.frames for c in out_eager[:3]] == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9], [10, 11]]
+    assert out_eager[2].reason == "turn" and out_eager[2].window == [10, 11]
+    # Held, the same frames give one cluster fewer per strip end; both cover every frame once.
+    assert len(out_eager) > len(out_held)
+    for out in (out_held, out_eager):
+        assert sorted(i for c in out for i in c.frames) == list(range(len(frames)))

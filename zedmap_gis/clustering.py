@@ -112,6 +112,9 @@ class Clusterer:
     headings derived from the flight track for frames without a heading in
     their metadata (the camera's yaw relative to the direction of travel,
     learned from bundle adjustment; 0 assumes the image top faces forward).
+    ``hold_for_tail`` (default) holds an overlap closure until the next cluster
+    has three frames, so that a strip's short tail can join it; without it,
+    every cluster is emitted as it closes.
     """
 
     def __init__(
@@ -121,12 +124,14 @@ class Clusterer:
         mode: str = "auto",
         max_frames: int = 15,
         max_turn_deg: float = 45.0,
+        hold_for_tail: bool = True,
     ) -> None:
         self.height_of = height_of
         self.min_overlap = min_overlap
         self.mode = mode
         self.max_frames = max(3, max_frames)
         self.max_turn_deg = max_turn_deg
+        self.hold_for_tail = hold_for_tail
         self._cluster_dir: np.ndarray | None = None
         self.heading_offset = 0.0
         self._open: list[Frame] = []
@@ -221,11 +226,14 @@ class Clusterer:
         while the next cluster has fewer than three frames, that short tail is
         merged into the held cluster: a strip end never becomes a one- or
         two-frame window without neighbours ahead. Emission is delayed by at
-        most two frames.
+        most two frames. Without ``hold_for_tail`` every cluster is emitted as
+        it closes, a short tail too.
         """
         out: list[Cluster] = []
         if cluster is None:
             return out
+        if cluster.reason in ("overlap", "max_frames") and not self.hold_for_tail:
+            return [self._emit(cluster)]
         if cluster.reason in ("overlap", "max_frames"):
             if self._held is not None:
                 out.append(self._emit(self._held))

@@ -83,12 +83,18 @@ class ClusteringConfig:
     ``min_overlap`` the footprint overlap with the cluster's first frame below
     which a cluster closes; ``mode`` ``"auto"`` (overlap with GNSS, fixed
     triples without), ``"overlap"`` or ``"triples"``; ``max_frames`` a hard
-    cap on cluster length.
+    cap on cluster length; ``hold_for_tail``: a cluster closed on overlap
+    waits until the next one has three frames, so that a strip's short tail
+    (one or two frames before a turn or the end) joins it instead of making a
+    window of its own (false: emitted at once, two frame intervals sooner in
+    ``zedmap watch``; a short tail is then adjusted and mapped against the
+    previous window's anchors).
     """
 
     min_overlap: float = 0.10
     mode: str = "auto"
     max_frames: int = 15
+    hold_for_tail: bool = True
 
 
 @dataclass

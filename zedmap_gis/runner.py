@@ -196,6 +196,7 @@ class Runner:
             min_overlap=config.clustering.min_overlap,
             mode=config.clustering.mode if inp.use_gnss else "triples",
             max_frames=config.clustering.max_frames,
+            hold_for_tail=config.clustering.hold_for_tail,
         )
         # Stage instances (a missing optional dependency fails here, before any work).
         self.stages: dict[str, Any] = {}
