@@ -211,3 +211,24 @@ def test_without_the_hold_clusters_are_emitted_as_they_close() -> None:
     assert len(out_eager) > len(out_held)
     for out in (out_held, out_eager):
         assert sorted(i for c in out for i in c.frames) == list(range(len(frames)))
+
+
+def test_after_a_pause_the_heading_comes_from_the_new_track() -> None:
+    # No yaw in the metadata: headings come from the track. The drone lands after flying
+    # north, and takes off again 200 m to the north-east, flying east.
+    before = [_frame(i, 0.0, 16.0 * i) for i in range(4)]
+    after = [_frame(4 + k, 200.0 + 16.0 * k, 300.0) for k in range(4)]
+    cl = Clusterer(height_of=lambda f: 100.0)
+    for f in before:
+        cl.push(f)
+    cl.pause()
+    out = []
+    for f in after:
+        out += cl.push(f)
+    out += cl.flush()
+    fps = out[-1].footprints
+    first, second = fps[4], fps[5]
+    # Same shape, same orientation: the first frame's footprint is the second's, shifted 16 m east.
+    assert first.area == pytest.approx(second.area, rel=1e-9)
+    shifted = np.asarray(second.exterior.coords) - [16.0, 0.0]
+    assert np.abs(np.asarray(first.exterior.coords) - shifted).max() < 1e-6

@@ -341,7 +341,8 @@ class Clusterer:
         Handled like the end of a strip: a held overlap closure is emitted,
         with the open cluster merged into it when that has fewer than three
         frames. A frame that comes after a pause opens a new cluster, with its
-        own direction of travel (the drone may go on elsewhere).
+        own direction of travel and, without a heading in its metadata, a
+        heading from the frames after the pause (the drone may go on elsewhere).
         """
         out: list[Cluster] = []
         if self._pending_first is not None:
@@ -352,6 +353,7 @@ class Clusterer:
             out.append(self._emit(self._held))
             self._held = None
         self._cluster_dir = None
+        self._prev = None  # the track from the frame before the pause says nothing of the next
         return out
 
     def flush(self) -> list[Cluster]:
