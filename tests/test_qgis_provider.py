@@ -34,7 +34,7 @@ from zedmap_qgis import backends, commands, process, report_html  # noqa: E402
 ZEDMAP = str(Path(sys.executable).with_name("zedmap"))
 QGIS_PROCESS = "/usr/bin/qgis_process.bin"
 SYSTEM_PYTHON = "/usr/bin/python3"
-ALGORITHMS = ("zedmap:reconstruct", "zedmap:dsmquality", "zedmap:markererrors", "zedmap:simulate")
+ALGORITHMS = ("zedmap:reconstruct", "zedmap:live", "zedmap:dsmquality", "zedmap:markererrors", "zedmap:simulate")
 # ETRS89 / UTM 33N: not the simulator's EPSG:32633, so the CRS the DSM ends up in shows that the
 # algorithm's CRS parameter reached zedmap run.
 OUTPUT_CRS = "EPSG:25833"
@@ -94,6 +94,24 @@ def test_run_command_matches_the_cli_parser() -> None:
     a = build_parser().parse_args(sim[1:])
     assert (a.out, a.frames, a.strips, a.altitude, a.width, a.height, a.gnss_sigma, a.seed, a.json) == (
         "sim", "8", "2", "55.5", "640", "480", "2,3", "1", True)
+
+
+def test_watch_command_matches_the_cli_parser() -> None:
+    """The live algorithm's command line is one ``zedmap watch`` accepts, with the run's options."""
+    from zedmap_gis.cli import build_parser
+
+    cmd = commands.watch_command(
+        ZEDMAP, "incoming", "live", gnss="g.csv", camera="c.json", matcher="sift", depth="stereo",
+        width=512, dsm_cell=0.0, crs="EPSG:25833", idle_timeout=90, pause_intervals=2.5,
+    )
+    assert cmd[:7] == [ZEDMAP, "watch", "incoming", "-o", "live", "--progress", "json"]
+    args = build_parser().parse_args(cmd[1:])
+    assert (args.command, str(args.images), str(args.output)) == ("watch", "incoming", "live")
+    assert (args.gnss, args.camera, args.matcher, args.depth, args.width, args.crs) == (
+        "g.csv", "c.json", "sift", "stereo", 512, "EPSG:25833")
+    assert (args.idle_timeout, args.pause_intervals) == (90.0, 2.5)
+    bare = commands.watch_command("zedmap", "i", "o")
+    assert bare == ["zedmap", "watch", "i", "-o", "o", "--progress", "json"]
 
 
 def test_numbers_round_trip() -> None:
@@ -267,6 +285,34 @@ def test_cancel_kills_the_process_tree(fake_cli: list[str]) -> None:
         assert not _alive(pid), pid
     with pytest.raises(ProcessLookupError):
         os.killpg(res.pid, 0)
+
+
+@pytest.mark.skipif(sys.platform.startswith("win"), reason="POSIX process groups")
+def test_a_stopped_watch_writes_its_outputs_within_the_grace(tmp_path: Path) -> None:
+    """What the live algorithm's cancel relies on: ``zedmap watch`` stopped with SIGTERM (the
+    cancel's first signal) finishes its run and exits with 0 when given the time."""
+    from synthetic_images import write_jpeg
+
+    live = tmp_path / "incoming"
+    live.mkdir()
+    for i in range(4):
+        write_jpeg(live / f"IMG_{i:03d}.jpg", size=(320, 240), lat=47.07 + i * 15 / 111_200, seed=i)
+    out = tmp_path / "out"
+    log = out / "run_log.jsonl"
+    deadline = time.monotonic() + 120
+
+    def is_canceled() -> bool:  # stop once every frame is in (or give up)
+        return time.monotonic() > deadline or (log.exists() and log.read_text().count('"frame_ingested"') == 4)
+
+    res = process.run_process(
+        [ZEDMAP, "watch", str(live), "-o", str(out), "--progress", "json", "--stop-after", "clusters",
+         "--flight-height", "60", "--idle-timeout", "0", "--poll", "0.2"],
+        is_canceled=is_canceled, grace=60.0,
+    )
+    assert time.monotonic() < deadline
+    assert res.canceled and res.returncode == 0, res.stderr_tail
+    summary = json.loads((out / "run_summary.json").read_text())
+    assert summary["frames_used"] == 4 and summary["clusters"]
 
 
 # --------------------------------------------------------------------------
@@ -483,6 +529,7 @@ def test_qgis_lists_the_algorithms(qgis_env: dict) -> None:
     assert set(ALGORITHMS) <= set(provider["algorithms"])
     names = {k: v["name"] for k, v in provider["algorithms"].items()}
     assert names["zedmap:reconstruct"] == "Reconstruct from UAV images"
+    assert names["zedmap:live"] == "Live mapping (watch a folder)"
     assert names["zedmap:dsmquality"] == "DSM quality metrics"
     assert names["zedmap:markererrors"] == "Marker distance errors"
     assert names["zedmap:simulate"] == "Simulate a flight"
@@ -534,6 +581,27 @@ def test_qgis_reconstruct_produces_valid_rasters(qgis_env: dict, recon: dict) ->
     for part in ("-o", "--progress json", f"--crs {OUTPUT_CRS}", "--width 512", "--matcher", "--depth"):
         assert part in cmd
     assert any(line.startswith("zedmap finished") for line in info)
+
+
+@qgis
+def test_qgis_live_mapping_of_a_folder(qgis_env: dict, sim: dict, tmp_path: Path) -> None:
+    """"Live mapping" watches the folder, maps every frame in it, ends after the idle timeout
+    and writes the same kind of products as "Reconstruct"."""
+    r = sim["results"]
+    out = tmp_path / "live"
+    res = qgis_json(qgis_run(qgis_env, "zedmap:live", IMAGES=r["IMAGES"], GNSS=r["GNSS_CSV"], CAMERA=r["CAMERA"],
+                             WIDTH=512, CRS=OUTPUT_CRS, IDLE_TIMEOUT=4, PAUSE_INTERVALS=3, OUTPUT_FOLDER=out))
+    results = res["results"]
+    dsm, ortho = open_rasters(qgis_env, results["DSM"], results["ORTHO"])
+    assert dsm["valid"] and ortho["valid"] and dsm["crs"] == OUTPUT_CRS
+    assert Path(results["POINTS"]).is_file() and Path(results["REPORT"]).is_file()
+    summary = json.loads((out / "run_summary.json").read_text())
+    assert summary["frames_used"] == len(list(Path(r["IMAGES"]).glob("*.JPG"))) == 8
+    info = res["log"]["info"]
+    cmd = next(line for line in info if line.startswith(ZEDMAP + " watch "))
+    for part in ("--idle-timeout 4", "--pause-intervals 3", f"--crs {OUTPUT_CRS}", "--width 512"):
+        assert part in cmd
+    assert any("preview_dsm.tif" in line for line in info)
 
 
 @qgis

@@ -87,9 +87,15 @@ def run(
     cmd: Sequence[str],
     feedback: QgsProcessingFeedback | None,
     echo_stdout: bool = True,
+    finish_on_cancel: float = 0.0,
 ) -> process.ProcessResult:
     """Run the command line ``cmd`` (``[zedmap, ...]``); the result when it exits with 0, else
-    QgsProcessingException with the CLI's one-line error."""
+    QgsProcessingException with the CLI's one-line error.
+
+    On cancel the process group gets SIGTERM, then SIGKILL after a few seconds.
+    With ``finish_on_cancel`` > 0 (seconds; ``zedmap watch``, which writes its
+    products on SIGTERM) it is given that long to finish, and a run that then
+    exits with 0 counts as done (``result.canceled`` says it was stopped)."""
     cmd = [str(a) for a in cmd]
     exe = cmd[0]
     bridge = _FeedbackBridge(feedback)
@@ -102,9 +108,14 @@ def run(
             on_stderr=bridge.stderr,
             on_stdout=lambda line: bridge.stdout(line, echo_stdout),
             is_canceled=(feedback.isCanceled if feedback is not None else None),
+            grace=finish_on_cancel if finish_on_cancel > 0 else 5.0,
         )
     except OSError as exc:
         raise QgsProcessingException(f"cannot start {exe}: {exc}") from None
+    if result.canceled and finish_on_cancel > 0 and result.returncode == 0:
+        if feedback is not None:
+            feedback.pushInfo(f"zedmap stopped on request and wrote its products ({result.seconds:.1f} s)")
+        return result
     if result.canceled:
         if feedback is not None:
             feedback.pushInfo(f"zedmap was canceled (process group {result.pid} stopped)")

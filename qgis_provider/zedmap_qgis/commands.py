@@ -1,7 +1,7 @@
 """Command lines of the ``zedmap`` sub-commands the algorithms run (standard library only).
 
-The flags are those of ``zedmap run --help``, ``zedmap evaluate --help`` and
-``zedmap simulate --help``. Every command asks for ``--progress json`` so
+The flags are those of ``zedmap run --help`` (and ``zedmap watch --help``),
+``zedmap evaluate --help`` and ``zedmap simulate --help``. Every command asks for ``--progress json`` so
 that the provider can drive QGIS's progress bar.
 """
 
@@ -38,8 +38,37 @@ def normalise_crs(crs: str | None) -> str | None:
     return text
 
 
-def run_command(
+def run_command(exe: str, images: str, output: str, **options: Any) -> list[str]:
+    """``zedmap run IMAGES -o OUT --progress json [...]``. ``options``: the files ``gnss``,
+    ``camera``, ``markers`` and ``config``; the stages ``matcher``, ``ba``, ``depth`` and
+    ``fuser``; ``width`` (pixels), ``dsm_cell`` (metres), ``crs``, ``depth_frames`` (left out
+    for the default, ``middle``) and ``extra`` arguments; what is None is left out."""
+    return _pipeline_command(exe, "run", images, output, **options)
+
+
+def watch_command(
     exe: str,
+    folder: str,
+    output: str,
+    *,
+    idle_timeout: float | None = None,
+    pause_intervals: float | None = None,
+    **options: Any,
+) -> list[str]:
+    """``zedmap watch FOLDER -o OUT --progress json [...]``: the ``options`` of :func:`run_command`,
+    plus ``--idle-timeout`` (seconds without a new frame before the products are written) and
+    ``--pause-intervals`` (frame intervals without one before the open cluster is mapped)."""
+    extra = list(options.pop("extra", ()))
+    if idle_timeout is not None:
+        extra += ["--idle-timeout", number(idle_timeout)]
+    if pause_intervals is not None:
+        extra += ["--pause-intervals", number(pause_intervals)]
+    return _pipeline_command(exe, "watch", folder, output, extra=extra, **options)
+
+
+def _pipeline_command(
+    exe: str,
+    sub: str,
     images: str,
     output: str,
     *,
@@ -57,9 +86,7 @@ def run_command(
     depth_frames: str | None = None,
     extra: Sequence[str] = (),
 ) -> list[str]:
-    """``zedmap run IMAGES -o OUT --progress json [...]``; ``depth_frames`` is left out for the
-    default (``middle``)."""
-    cmd = [exe, "run", str(images), "-o", str(output), *PROGRESS]
+    cmd = [exe, sub, str(images), "-o", str(output), *PROGRESS]
     for flag, value in (("--config", config), ("--gnss", gnss), ("--camera", camera), ("--markers", markers)):
         if value:
             cmd += [flag, str(value)]

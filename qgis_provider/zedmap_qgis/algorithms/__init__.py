@@ -5,8 +5,10 @@ from __future__ import annotations
 
 def all_algorithms() -> list:
     from .dsm_quality import DsmQualityAlgorithm
+    from .live import LiveMappingAlgorithm
     from .marker_errors import MarkerErrorsAlgorithm
     from .reconstruct import ReconstructAlgorithm
     from .simulate import SimulateAlgorithm
 
-    return [ReconstructAlgorithm(), DsmQualityAlgorithm(), MarkerErrorsAlgorithm(), SimulateAlgorithm()]
+    return [ReconstructAlgorithm(), LiveMappingAlgorithm(), DsmQualityAlgorithm(), MarkerErrorsAlgorithm(),
+            SimulateAlgorithm()]

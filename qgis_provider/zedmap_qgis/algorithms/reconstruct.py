@@ -135,16 +135,13 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
         self.addOutput(QgsProcessingOutputFile(self.POINTS, self.tr("Point cloud (LAZ)")))
         self.addOutput(QgsProcessingOutputHtml(self.REPORT, self.tr("Report (HTML)")))
 
-    def processAlgorithm(self, parameters: dict, context: Any, feedback: Any) -> dict:
-        images = self.absolute(self.parameterAsFile(parameters, self.IMAGES, context))
-        out = self.absolute(self.parameterAsFileOutput(parameters, self.OUTPUT_FOLDER, context))
-        if not images:
-            raise QgsProcessingException("no image folder given")
+    def pipeline_options(self, parameters: dict, context: Any) -> dict[str, Any]:
+        """The keyword arguments of :func:`commands.run_command` (and ``watch_command``) that the
+        parameters give, the image folder and output folder excepted."""
         stages = {param: self.parameterAsEnumString(parameters, param, context) for param, _s, _l in STAGE_PARAMS}
         crs = crs_argument(self.parameterAsCrs(parameters, self.CRS, context)
                            if parameters.get(self.CRS) not in (None, "") else None)
-        cmd = commands.run_command(
-            cli.executable_for(feedback), images, out,
+        return dict(
             gnss=self.absolute(self.parameterAsFile(parameters, self.GNSS, context)) or None,
             camera=self.absolute(self.parameterAsFile(parameters, self.CAMERA, context)) or None,
             markers=self.absolute(self.parameterAsFile(parameters, self.MARKERS, context)) or None,
@@ -155,9 +152,26 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
             crs=crs,
             depth_frames=self.parameterAsEnumString(parameters, self.DEPTH_FRAMES, context),
         )
-        feedback.pushInfo(f"output CRS: {crs or 'automatic'}")
-        cli.run(cmd, feedback)
 
+    def folders(self, parameters: dict, context: Any) -> tuple[str, str]:
+        """The image folder and the output folder (absolute)."""
+        images = self.absolute(self.parameterAsFile(parameters, self.IMAGES, context))
+        out = self.absolute(self.parameterAsFileOutput(parameters, self.OUTPUT_FOLDER, context))
+        if not images:
+            raise QgsProcessingException("no image folder given")
+        return images, out
+
+    def processAlgorithm(self, parameters: dict, context: Any, feedback: Any) -> dict:
+        images, out = self.folders(parameters, context)
+        options = self.pipeline_options(parameters, context)
+        cmd = commands.run_command(cli.executable_for(feedback), images, out, **options)
+        feedback.pushInfo(f"output CRS: {options['crs'] or 'automatic'}")
+        cli.run(cmd, feedback)
+        return self.products(out, context, feedback)
+
+    def products(self, out: str, context: Any, feedback: Any) -> dict:
+        """The results: the products in ``out`` (an error is reported for each one missing); the
+        DSM and the ortho are loaded into the project when the algorithm ends."""
         results: dict[str, Any] = {self.OUTPUT_FOLDER: out}
         products = {
             self.DSM: "dsm.tif", self.ORTHO: "ortho.tif", self.POINTS: "points.laz", self.REPORT: "report.html",
