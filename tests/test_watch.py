@@ -178,7 +178,7 @@ def test_watch_maps_the_open_cluster_when_the_stream_pauses(tmp_path: Path) -> N
     live = tmp_path / "incoming"
     live.mkdir()
     out = tmp_path / "out"
-    proc = _watch(live, out, "--idle-timeout", "5", "--poll", "0.1", "--pause-intervals", "3",
+    proc = _watch(live, out, "--idle-timeout", "5", "--poll", "0.1", "--pause-intervals", "3", "--progress", "json",
                   "--set", "frame_source.pause_min_seconds=1.5", "--set", "frame_source.settle_seconds=0.2")
     try:
         for i in range(10):
@@ -201,3 +201,6 @@ def test_watch_maps_the_open_cluster_when_the_stream_pauses(tmp_path: Path) -> N
     assert at_pause[0]["t"] < ingested[7]
     assert sorted(i for c in closed for i in c["frames"]) == list(range(10))
     assert all(min(c["frames"]) > 6 for c in closed if c["t"] > ingested[7])
+    # The user is told (a JSON status line here; a line above the bars on a terminal).
+    said = [json.loads(line)["message"] for line in stderr.splitlines() if line.startswith("{")]
+    assert sum("no new frame for a while" in m for m in said) == 2

@@ -394,6 +394,9 @@ class Runner:
         closed = self.clusterer.pause()
         self.timer.add("clustering", time.monotonic() - t)
         self.log("stream_paused", clusters=[c.id for c in closed])
+        if closed:
+            frames = sum(len(c.frames) for c in closed)
+            self.progress.message(f"zedmap: no new frame for a while: mapping the last {frames} frame(s) now")
         for cluster in closed:
             self._process_cluster(cluster)
         with self._count_lock:
