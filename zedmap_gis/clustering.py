@@ -232,9 +232,9 @@ class Clusterer:
         out: list[Cluster] = []
         if cluster is None:
             return out
-        if cluster.reason in ("overlap", "max_frames") and not self.hold_for_tail:
-            return [self._emit(cluster)]
         if cluster.reason in ("overlap", "max_frames"):
+            if not self.hold_for_tail:
+                return [self._emit(cluster)]
             if self._held is not None:
                 out.append(self._emit(self._held))
             self._held = cluster

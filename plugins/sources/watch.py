@@ -20,7 +20,8 @@ import itertools
 import logging
 import statistics
 import time
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -84,13 +85,13 @@ class WatchSource:
         name = p.name.lower()
         return p.is_file() and is_image_file(p) and not any(m in name for m in _TEMP_MARKERS)
 
-    def pause_after(self, arrivals: list[float]) -> float | None:
+    def pause_after(self, arrivals: Sequence[float]) -> float | None:
         """Seconds without a new frame that make a pause, from the monotonic arrival times
         (seconds) of the frames so far; ``None`` when pauses are off or no frame came yet."""
         p = self.params
         if p.pause_intervals <= 0 or not arrivals:
             return None
-        recent = arrivals[-p.pause_history:]
+        recent = list(arrivals)[-p.pause_history:]
         gaps = [b - a for a, b in itertools.pairwise(recent)]
         interval = statistics.median(gaps) if gaps else 0.0
         return max(p.pause_min_seconds, p.pause_intervals * interval)
@@ -101,7 +102,8 @@ class WatchSource:
             raise ZedmapError("folder to watch not found", root)
         pending: dict[str, tuple[int, float, float]] = {}  # name -> (size, mtime, since)
         last_new = time.monotonic()
-        arrivals: list[float] = []  # when each yielded frame was first seen (monotonic s)
+        # When the last yielded frames were first seen (monotonic s).
+        arrivals: deque[float] = deque(maxlen=self.params.pause_history)
         paused = False
         while True:
             now = time.monotonic()
@@ -124,7 +126,6 @@ class WatchSource:
             for _, name, p in sorted(ready):
                 self.seen.add(name)
                 arrivals.append(pending.pop(name)[2])
-                del arrivals[:-self.params.pause_history]
                 last_new = time.monotonic()
                 paused = False
                 yield p
