@@ -165,3 +165,7 @@ def test_demo_maps_the_simulated_flight_and_reports_its_accuracy(tmp_path: Path)
     assert seen["frames"] >= 1 and seen["seen_cells"] > 1000
     assert seen["completeness_of_seen"] > 0.8
     assert acc["markers"]["separations"]["n_pairs"] >= 1
+    # Every frame has a final pose: adjusted in a window, or localized by PnP on its tie-points.
+    doc = json.loads((tmp_path / "demo" / "map" / "poses.json").read_text())
+    assert len(doc["frames"]) == 6
+    assert {f["status"] for f in doc["frames"]} <= {"window", "anchor", "localized"}

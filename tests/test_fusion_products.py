@@ -993,3 +993,31 @@ def test_depth_records_round_trip(tmp_path: Path) -> None:
     view = local_view(back, GEOREF)
     assert np.allclose(view.depth[np.isfinite(view.depth)], (dm.depth * GEOREF.s)[np.isfinite(dm.depth)], atol=1e-4)
     assert np.allclose(view.C, GEOREF.apply(dm.pose.C[None])[0])
+
+
+def test_localized_members_keep_their_pnp_pose_in_the_products() -> None:
+    """A cluster member posed by PnP on its window's tie-points is ``localized`` and keeps
+    that pose (georeferenced) in the products; an adjusted pose wins over it, and a
+    member without one stays a pose-less ``member``."""
+    from zedmap_gis.products.cameras import frame_status, local_poses
+
+    def pose(x: float) -> Pose:
+        return Pose(R=rotation_from_ypr(0.0, -90.0, 0.0), C=np.array([x, 0.0, 50.0]))
+
+    ok = BAStats(backend="scipy", converged=True)
+    w0 = WindowResult(cluster=0, poses={0: pose(0), 1: pose(10), 2: pose(20)}, stats=ok,
+                      points=np.zeros((0, 3)), localized={3: pose(30.5)})
+    # The next window re-adjusts frame 3 (which wins over its PnP pose); 5 stays localized.
+    w1 = WindowResult(cluster=1, poses={2: pose(20), 3: pose(30), 4: pose(40)}, stats=ok,
+                      points=np.zeros((0, 3)), fixed=[2], localized={5: pose(50.2)})
+    clusters = [Cluster(id=0, frames=[0, 1, 2, 3], window=[0, 1, 2], middle=1),
+                Cluster(id=1, frames=[4, 5, 6], window=[2, 3, 4], middle=3)]
+    frames = {i: Frame(index=i, path=Path(f"f{i}.jpg"), name=f"f{i}.jpg", width=100, height=80) for i in range(7)}
+    georef = Similarity(s=2.0, t=np.array([100.0, 0.0, 0.0]))
+    poses = local_poses([w0, w1], georef)
+    assert sorted(poses) == [0, 1, 2, 3, 4, 5]
+    assert np.allclose(poses[3].C, [160.0, 0.0, 100.0])  # the window's pose, georeferenced
+    assert np.allclose(poses[5].C, [200.4, 0.0, 100.0])  # the PnP pose, georeferenced
+    status = frame_status(frames, [w0, w1], clusters)
+    assert status == {0: "window", 1: "window", 2: "anchor", 3: "window", 4: "window",
+                      5: "localized", 6: "member"}

@@ -42,6 +42,8 @@ class GeojsonWriter:
             status = props["status"]
             if status in ("window", "anchor"):
                 props["pose_source"] = "bundle adjustment"
+            elif status == "localized":
+                props["pose_source"] = "PnP on its window's tie-points"
             elif status == "fallback":
                 props["pose_source"] = "gnss/metadata (window failed)"
             else:
@@ -54,7 +56,7 @@ class GeojsonWriter:
                 "origin": frame.origin.tolist(),
                 "georeferenced": bool(frame.georeferenced),
                 "metric": bool(frame.metric),
-                "status_values": ["window", "anchor", "fallback", "member", "unused"],
+                "status_values": ["window", "anchor", "localized", "fallback", "member", "unused"],
             },
             "features": feats,
         }

@@ -232,8 +232,8 @@ def fig_ortho(ortho: Raster, max_px: int) -> str:
     return _png(fig)
 
 
-STATUS_COLOURS = {"anchor": "tab:blue", "window": "tab:green", "fallback": "tab:red",
-                  "member": "tab:orange", "unused": "tab:gray"}
+STATUS_COLOURS = {"anchor": "tab:blue", "window": "tab:green", "localized": "tab:purple",
+                  "fallback": "tab:red", "member": "tab:orange", "unused": "tab:gray"}
 
 
 def _footprints(products: Products) -> dict[int, Any]:

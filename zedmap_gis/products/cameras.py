@@ -6,7 +6,9 @@ Status of a frame (``cameras.geojson``):
   pose anchor of a later window;
 * ``"window"``: adjusted in a window (never an anchor);
 * ``"fallback"``: its window failed; the pose comes from GNSS/metadata only;
-* ``"member"``: in a cluster but in no window (no pose of its own);
+* ``"localized"``: in a cluster but outside its bundle-adjustment window;
+  posed by PnP on the window's tie-points (``bundle_adjuster.localize_members``);
+* ``"member"``: in a cluster but in no window, and not localized (no pose of its own);
 * ``"unused"``: in no cluster.
 
 Poses are returned in the local project frame (metres), footprints as
@@ -29,12 +31,14 @@ def frame_status(frames: dict[int, Frame], windows: list[WindowResult], clusters
     adjusted: set[int] = set()
     anchors: set[int] = set()
     fallback: set[int] = set()
+    localized: set[int] = set()
     for w in windows:
         if w.fallback:
             fallback.update(w.poses)
             continue
         anchors.update(w.fixed)
         adjusted.update(i for i in w.poses if i not in w.fixed)
+        localized.update(w.localized)
     members = {i for c in clusters for i in c.frames}
     status = {}
     for i in frames:
@@ -42,6 +46,8 @@ def frame_status(frames: dict[int, Frame], windows: list[WindowResult], clusters
             status[i] = "anchor"
         elif i in adjusted:
             status[i] = "window"
+        elif i in localized:
+            status[i] = "localized"
         elif i in fallback:
             status[i] = "fallback"
         elif i in members:
@@ -54,17 +60,24 @@ def frame_status(frames: dict[int, Frame], windows: list[WindowResult], clusters
 def local_poses(windows: list[WindowResult], georef: Similarity) -> dict[int, Pose]:
     """Each frame's pose in the local frame: from the latest window that adjusted it.
 
-    A pose held fixed in a later window is the same pose; fallback (GNSS-only)
-    poses are used only for frames no successful window adjusted.
+    A pose held fixed in a later window is the same pose. A cluster member
+    outside the windows gets its PnP pose on the window's tie-points
+    (``WindowResult.localized``); fallback (GNSS-only) poses are used only for
+    frames that neither.
     """
     poses: dict[int, Pose] = {}
     fallback: dict[int, Pose] = {}
+    localized: dict[int, Pose] = {}
     for w in windows:
+        if not w.fallback:
+            localized.update(w.localized)
         for i, pose in w.poses.items():
             if w.fallback:
                 fallback[i] = pose
             elif i not in w.fixed or i not in poses:
                 poses[i] = pose
+    for i, pose in localized.items():
+        poses.setdefault(i, pose)
     for i, pose in fallback.items():
         poses.setdefault(i, pose)
     return {i: georef.apply_pose(p) for i, p in poses.items()}
