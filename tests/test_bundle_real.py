@@ -49,3 +49,64 @@ def test_real_windows_converge(dataset: str, tmp_path: Path) -> None:
     adjusted = [gnss_residual(f, p) for w in summary.windows for f, p in w.poses.items() if f not in w.fixed]
     placed = [gnss_residual(f, p) for w in summary.windows for f, p in w.localized.items()]
     assert not placed or max(placed) < max(adjusted) + 2.0, (placed, adjusted)
+
+
+def test_global_adjustment_diagnosis_on_brighton(tmp_path: Path) -> None:
+    """benchmarks/bench_global_ba.py's pieces on real data: the windows' tie-points, recorded
+    through ``WindowSolver.track_log`` and merged across windows, re-adjusted all at once
+    with radial distortion shared by the flight, agree better with Brighton's reference
+    cloud than the windows' own (the diagnosis in benchmarks/README.md)."""
+    import dataclasses
+    import importlib.util
+
+    import laspy
+    from conftest import data_dir
+    from scipy.spatial import cKDTree
+
+    from zedmap_gis.bundle.window import prior_axis
+    from zedmap_gis.stages import BAProblem
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("bench_global_ba", root / "benchmarks" / "bench_global_ba.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    images = data_dir("brighton_beach") / "images"
+    reg = load_registry()
+    cfg = load_config(reg, None, {"input": {"images": str(images)}}, stop_after="ba")
+    runner = Runner(cfg, reg, tmp_path / "out", stop_after="ba")
+    solver = runner._window_solver()
+    solver.track_log = []
+    summary = runner.run(sorted(images.glob("*.JPG")))
+    assert len(solver.track_log) == len(summary.windows)
+    pts, of, op, ouv, poses = bench.merge_tracks(solver.track_log)
+    n_window_points = sum(len(r["points"]) for r in solver.track_log)
+    assert len(pts) < n_window_points  # points carried through the anchors are merged
+    assert len(set(zip(of.tolist(), ouv[:, 0].tolist(), ouv[:, 1].tolist()))) == len(of)  # each pixel once
+    assert set(poses) == {f for w in summary.windows for f in w.poses}
+
+    frames, params, cam, georef = runner.frames, solver.params, solver._camera, solver.georef
+    s = solver.store.scale_of(solver.track_log[-1]["frames"][0])
+    cam_m = dataclasses.replace(cam, width=round(cam.width * s), height=round(cam.height * s), fx=cam.fx * s,
+                                fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5, cy=(cam.cy + 0.5) * s - 0.5)
+    priors = {f: (georef.inverse_apply(frames[f].position[None])[0],
+                  np.array([params.gnss_sigma_xy] * 2 + [params.gnss_sigma_z]) / georef.s) for f in poses}
+    axes = {}
+    for f in poses:
+        a, sa = prior_axis(frames[f], params.gimbal_sigma_deg, params.nadir_sigma_deg)
+        axes[f] = (georef.R.T @ a, sa)
+    problem = BAProblem(camera=cam_m, poses=dict(poses), fixed=set(), priors=priors, points=pts.copy(),
+                        obs_frame=of, obs_point=op, obs_uv=(ouv + 0.5) * s - 0.5, huber_px=params.huber_px,
+                        refine_intrinsics=("k1", "k2"), axis_priors=axes)
+    sol = solver.backend.solve(problem)
+    assert sol.converged and sol.rmse_final < 0.5 * sol.rmse_initial and sol.rmse_final < 0.6
+
+    las = laspy.read(str(data_dir("brighton_beach") / "reference_model.laz"))
+    ref = np.c_[las.x, las.y, las.z]
+    tree = cKDTree(ref[:, :2])
+    origin = np.asarray(runner.local_frame.origin, dtype=float)
+    before = bench.against_reference(bench.bending(poses, frames, params)[0].apply(pts) + origin, ref, tree)
+    after = bench.against_reference(bench.bending(sol.poses, frames, params)[0].apply(sol.points) + origin,
+                                    ref, tree)
+    assert before["points"] > 3000 and after["points"] > 3000
+    assert after["nmad_m"] < 0.85 * before["nmad_m"], (before, after)  # measured 0.447 -> 0.311 m

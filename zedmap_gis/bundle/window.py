@@ -105,6 +105,10 @@ class WindowSolver:
         self._kp_pid: dict[int, np.ndarray] = {}
         self._posed: dict[int, Pose] = {}
         self._camera: CameraModel | None = None
+        # Diagnostics (off by default: it grows with the flight): set to a list and every
+        # solved window appends its tie-points there (see :meth:`_remember`), e.g. for
+        # benchmarks/bench_global_ba.py.
+        self.track_log: list[dict[str, Any]] | None = None
         self._pending: tuple[Any, ...] | None = None  # members of the last window still to pose
         self._heading_offset: float | None = None
 
@@ -577,7 +581,20 @@ class WindowSolver:
         window: list[int],
         keep_frames: int = 12,
     ) -> None:
-        """Add the window's tie-points to the local map and forget old frames."""
+        """Add the window's tie-points to the local map and forget old frames.
+
+        With :attr:`track_log` a list, the window's tie-points are also appended to it:
+        ``frames`` (stream indices), ``keypoints`` (T, F) keypoint index of each point in
+        each frame (-1 = not seen), ``points`` (T, 3) model-frame metres, ``uv`` frame ->
+        (K, 2) full-resolution keypoint pixels, ``poses`` the window's poses (model frame).
+        """
+        if self.track_log is not None:
+            self.track_log.append({
+                "frames": list(track_frames), "keypoints": np.array(kp_rows, copy=True),
+                "points": np.array(points, copy=True),
+                "uv": {f: np.array(feats[f].keypoints, copy=True) for f in track_frames},
+                "poses": dict(poses),
+            })
         carried_ok = np.isfinite(carried[:, 0])
         gid = np.full(len(points), -1)
         # A carried point keeps its id (found through any anchor frame's lookup).
