@@ -3,8 +3,8 @@
 The pipeline adjusts three-frame windows chained by fixed pose anchors (the
 paper's method). This script runs the pipeline up to BA on a flight, keeps
 every window's tie-points (``WindowSolver.track_log``), merges the points
-that share a keypoint in some frame (union-find over (frame, keypoint)), and
-solves one BA over every adjusted frame with GNSS priors (``gnss_sigma_xy`` /
+that share an observation (:func:`zedmap_gis.bundle.final.merge_tracks`), and
+solves one BA over every adjusted frame, with a free gauge, with GNSS priors (``gnss_sigma_xy`` /
 ``gnss_sigma_z``, metres) and attitude priors (gimbal, or nadir with
 ``--nadir-sigma`` degrees) on all of them, for each choice of shared
 intrinsics to refine. It reports, before and after, in the georeferenced
@@ -50,6 +50,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from zedmap_gis.bundle.final import merge_tracks  # noqa: E402
 from zedmap_gis.bundle.window import prior_axis  # noqa: E402
 from zedmap_gis.cli import build_parser  # noqa: E402
 from zedmap_gis.commands._pipeline_args import config_from_args  # noqa: E402
@@ -58,64 +59,6 @@ from zedmap_gis.model import Pose  # noqa: E402
 from zedmap_gis.plugins import load_registry  # noqa: E402
 from zedmap_gis.runner import Runner  # noqa: E402
 from zedmap_gis.stages import BAProblem  # noqa: E402
-
-
-def merge_tracks(log: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[int, Pose]]:
-    """Global points (latest window's estimate), observations (frame, point, full-res uv), latest poses.
-
-    Two window points are one point when they share an observation: the same
-    pixel of the same frame (SIFT gives a keypoint one index per dominant
-    orientation, so keypoints are told apart by position, to 1e-3 pixel).
-    """
-    parent: dict[Any, Any] = {}
-
-    def obs_key(r: dict[str, Any], f: int, k: int) -> tuple[int, float, float]:
-        u, v = r["uv"][f][k]
-        return (f, round(float(u), 3), round(float(v), 3))
-
-    def find(x: Any) -> Any:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for w, r in enumerate(log):
-        for t in range(len(r["points"])):
-            key = ("p", w, t)
-            parent.setdefault(key, key)
-            for j, f in enumerate(r["frames"]):
-                k = int(r["keypoints"][t, j])
-                if k >= 0:
-                    o = obs_key(r, f, k)
-                    parent.setdefault(o, o)
-                    a, b = find(key), find(o)
-                    if a != b:
-                        parent[b] = a
-    ids: dict[Any, int] = {}
-    pts: list[np.ndarray] = []
-    poses: dict[int, Pose] = {}
-    for w, r in enumerate(log):
-        poses.update(r["poses"])
-        for t in range(len(r["points"])):
-            root = find(("p", w, t))
-            if root not in ids:
-                ids[root] = len(pts)
-                pts.append(r["points"][t])
-            else:
-                pts[ids[root]] = r["points"][t]  # the latest window's estimate
-    seen: set[tuple[int, float, float]] = set()
-    of, op, ouv = [], [], []
-    for w, r in enumerate(log):
-        for t in range(len(r["points"])):
-            pid = ids[find(("p", w, t))]
-            for j, f in enumerate(r["frames"]):
-                k = int(r["keypoints"][t, j])
-                if k >= 0 and obs_key(r, f, k) not in seen:
-                    seen.add(obs_key(r, f, k))
-                    of.append(f)
-                    op.append(pid)
-                    ouv.append(r["uv"][f][k])
-    return np.array(pts), np.array(of), np.array(op), np.array(ouv), poses
 
 
 def georeference(poses: dict[int, Pose], frames: dict, params: Any) -> Any:
@@ -237,7 +180,7 @@ def main() -> int:
     if args.nadir_sigma is not None:
         params = dataclasses.replace(params, nadir_sigma_deg=args.nadir_sigma)
     pts0, of, op, ouv, poses0 = merge_tracks(solver.track_log)
-    s = solver.store.scale_of(solver.track_log[-1]["frames"][0])
+    s = solver.track_log[-1].scale[0]
     cam_m = dataclasses.replace(cam, width=int(round(cam.width * s)), height=int(round(cam.height * s)),
                                 fx=cam.fx * s, fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5, cy=(cam.cy + 0.5) * s - 0.5)
     georef = solver.georef

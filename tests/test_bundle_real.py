@@ -63,6 +63,7 @@ def test_global_adjustment_diagnosis_on_brighton(tmp_path: Path) -> None:
     from conftest import data_dir
     from scipy.spatial import cKDTree
 
+    from zedmap_gis.bundle.final import merge_tracks
     from zedmap_gis.bundle.window import prior_axis
     from zedmap_gis.stages import BAProblem
 
@@ -79,14 +80,14 @@ def test_global_adjustment_diagnosis_on_brighton(tmp_path: Path) -> None:
     solver.track_log = []
     summary = runner.run(sorted(images.glob("*.JPG")))
     assert len(solver.track_log) == len(summary.windows)
-    pts, of, op, ouv, poses = bench.merge_tracks(solver.track_log)
-    n_window_points = sum(len(r["points"]) for r in solver.track_log)
+    pts, of, op, ouv, poses = merge_tracks(solver.track_log)
+    n_window_points = sum(len(r.points) for r in solver.track_log)
     assert len(pts) < n_window_points  # points carried through the anchors are merged
     assert len(set(zip(of.tolist(), ouv[:, 0].tolist(), ouv[:, 1].tolist()))) == len(of)  # each pixel once
     assert set(poses) == {f for w in summary.windows for f in w.poses}
 
     frames, params, cam, georef = runner.frames, solver.params, solver._camera, solver.georef
-    s = solver.store.scale_of(solver.track_log[-1]["frames"][0])
+    s = solver.track_log[-1].scale[0]
     cam_m = dataclasses.replace(cam, width=round(cam.width * s), height=round(cam.height * s), fx=cam.fx * s,
                                 fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5, cy=(cam.cy + 0.5) * s - 0.5)
     priors = {f: (georef.inverse_apply(frames[f].position[None])[0],

@@ -149,3 +149,56 @@ def test_anchor_depth_metric_and_no_drift_on_a_four_strip_flight(tmp_path_factor
         ok = np.isfinite(true_d)
         rel = np.abs(z["depth"][ok] * georef.s - true_d[ok]) / true_d[ok]
         assert np.median(rel) <= 0.005, (path.name, np.median(rel))
+
+
+def _centre_rmse(runner: Runner, windows, sim) -> float:
+    georef, _ = runner._solver.final_georef()
+    est, tru = [], []
+    for w in windows:
+        for f, pose in {**w.localized, **w.poses}.items():
+            est.append(runner.local_frame.to_crs(georef.apply_pose(pose).C[None])[0])
+            tru.append(sim.poses[runner.frames[f].name].C)
+    est, tru = np.array(est), np.array(tru)
+    s, R, t = similarity_transform(est, tru)
+    return float(np.sqrt(np.mean(np.sum((s * est @ R.T + t - tru) ** 2, axis=1))))
+
+
+def test_final_adjustment_keeps_the_accuracy_and_refuses_the_depth_maps(ba_run, sim_flight, tmp_path) -> None:
+    """``bundle_adjuster.final_adjustment``: one BA over every window's tie-points after the
+    stream; the cameras stay as accurate as the windows' (against the truth, after a
+    similarity), the saved depth maps move to the refined poses, the products are fused
+    again from them, and the report says what was done."""
+    from zedmap_gis.depth import load_depth
+
+    reg = load_registry()
+    sim = sim_flight
+    over = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv), "camera": str(sim.camera_json)},
+            "bundle_adjuster": {"final_adjustment": True}}
+    cfg = load_config(reg, None, over, stop_after="all")
+    out = tmp_path / "out"
+    runner = Runner(cfg, reg, out, stop_after="all")
+    summary = runner.run(sorted(sim.images))
+    log = [json.loads(line) for line in (out / "run_log.jsonl").read_text().splitlines()]
+    final = [e for e in log if e["event"] == "final_adjustment"]
+    assert len(final) == 1 and final[0]["status"] == "ok", final
+    assert final[0]["rmse_final_px"] < final[0]["rmse_initial_px"]
+    assert final[0]["frames"] == len({f for w in summary.windows for f in w.poses})
+    before = _centre_rmse(ba_run["runner"], ba_run["summary"].windows, sim)
+    after = _centre_rmse(runner, summary.windows, sim)
+    assert after <= max(1.25 * before, 0.01) and after <= 0.001 * 60.0, (before, after)
+    # The depth maps were moved to the refined poses before they were fused again.
+    by_cluster = {w.cluster: w for w in summary.windows}
+    unadjusted = {f: p for w in ba_run["summary"].windows for f, p in {**w.localized, **w.poses}.items()}
+    moved = []
+    assert summary.depth_maps
+    for rec in summary.depth_maps:
+        w = by_cluster[rec["cluster"]]
+        pose = w.poses.get(rec["frame"], w.localized.get(rec["frame"]))
+        dm = load_depth(Path(rec["path"]))
+        assert np.allclose(dm.pose.C, pose.C) and np.allclose(dm.pose.R, pose.R)
+        moved.append(float(np.linalg.norm(dm.pose.C - unadjusted[rec["frame"]].C)))
+    assert max(moved) > 1e-4, moved  # the same windows as ba_run's, then moved by the adjustment
+    report = json.loads((out / "report.json").read_text())
+    assert report["bundle_adjustment"]["final"]["status"] == "applied"
+    assert report["timings"]["refusion"]["calls"] == 1
+    assert report["quality"]["dsm"]["n_valid"] > 10000

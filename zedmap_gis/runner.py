@@ -213,6 +213,7 @@ class Runner:
             for name in (config.products.writers if stop_after == "all" else [])
         ]
         self._solver = None  # created on the first cluster (needs the flight camera)
+        self._final_stats: dict[str, Any] = {"status": "off"}
         # Extract each frame's features in the background as it arrives: worth it when
         # frames trickle in (watch); in a batch run it only competes for the cores.
         self.prefetch_features = False
@@ -662,6 +663,8 @@ class Runner:
                     + (f" ({len(self.skipped)} skipped: {self.skipped[0]['reason']})" if self.skipped else "")
                 )
             self._collect_finished(wait=True)
+            if self._solver is not None and self._solver.params.final_adjustment and self.windows:
+                self._final_adjustment()
             if self._solver is not None:
                 self._solver.store.close()
             self.progress.finish("depth")
@@ -687,6 +690,43 @@ class Runner:
         )
         write_json_atomic(self.out_dir / "run_summary.json", summary.to_dict())
         return summary
+
+    def _final_adjustment(self) -> None:
+        """Adjust every window together (``bundle_adjuster.final_adjustment``), then move the
+        saved depth maps to the refined poses and fuse them again, so that the products
+        and the cameras agree."""
+        from .depth import load_depth, save_depth
+
+        self.progress.message("zedmap: adjusting every window together")
+        result = self._solver.adjust_globally(self.frames, self.windows)
+        if result is None:
+            self._final_stats = {"status": "not applied (see the run log)"}
+            return
+        self._final_stats = {"status": "applied", **result.stats}
+        if self.stop_after not in ("depth", "all") or not self._depth_records:
+            return
+        t = time.monotonic()
+        by_cluster = {w.cluster: w for w in self.windows}
+        records = sorted(self._depth_records, key=lambda r: (r["cluster"], r["frame"]))
+        for rec in records:
+            w = by_cluster.get(rec["cluster"])
+            pose = None if w is None or w.fallback else w.poses.get(rec["frame"], w.localized.get(rec["frame"]))
+            if pose is None:
+                continue
+            depth = load_depth(Path(rec["path"]))
+            # Only the pose moves: the depths were measured along the rays of the map's
+            # own camera (the refined k1, k2 changed Brighton's fused cloud by nothing
+            # measurable, 0.261 against 0.260 m median distance to the reference).
+            depth.pose = pose
+            save_depth(Path(rec["path"]), depth)
+        if self.stop_after == "all":
+            sc = self.config.fuser
+            self.stages["fuser"] = None  # the old volume goes before the new one is built
+            self.stages["fuser"] = fuser = self.registry.create("fuser", sc.name, sc.params, self.context)
+            for rec in records:
+                fuser.integrate(load_depth(Path(rec["path"])))
+        self.timer.add("refusion", time.monotonic() - t)
+        self._final_stats["refusion_seconds"] = round(time.monotonic() - t, 3)
 
     def _write_products(self) -> dict[str, str]:
         written: dict[str, str] = {}
@@ -721,6 +761,7 @@ class Runner:
         _remove_tree(self.work_dir / "fusion")  # the fuser's chunks, now in the products' own
         self.timer.add("products", time.monotonic() - t)
         products.report["timings"] = self.timer.as_dict()
+        products.report["final_adjustment"] = self._final_stats
         t = time.monotonic()
         # Writers are independent: run them side by side (GDAL, LAZ compression and
         # zlib release the GIL), each timed on its own.

@@ -104,7 +104,12 @@ class BundleParams:
     ``gimbal_sigma_deg`` the trust in the reported gimbal attitude (the
     gravity direction that fixes the reconstruction's tilt) and
     ``nadir_sigma_deg`` the assumed spread around straight down for frames
-    without attitude metadata.
+    without attitude metadata. ``final_adjustment``: once the stream has
+    ended, adjust every window's tie-points and frames together, with GNSS
+    priors at full weight and radial distortion shared by the flight, then
+    re-fuse the depth maps with the refined poses
+    (:mod:`zedmap_gis.bundle.final`); skipped beyond ``final_max_frames``
+    adjusted frames.
     """
 
     huber_px: float = 1.5
@@ -122,6 +127,8 @@ class BundleParams:
     member_width: int = 640
     gimbal_sigma_deg: float = 0.5
     nadir_sigma_deg: float = 3.0
+    final_adjustment: bool = False
+    final_max_frames: int = 500
 
     def __post_init__(self) -> None:
         if not 0 <= self.anchor_frames <= 5:
@@ -130,6 +137,8 @@ class BundleParams:
             raise ValueError(f"held_anchor_frames must be 0 to 5, not {self.held_anchor_frames}")
         if self.refine_intrinsics not in ("auto", "none", "radial", "focal+radial"):
             raise ValueError("refine_intrinsics must be auto, none, radial or focal+radial")
+        if self.final_max_frames < 3:
+            raise ValueError(f"final_max_frames must be at least 3, not {self.final_max_frames}")
         if self.member_width < 0:
             raise ValueError(f"member_width must be 0 or positive pixels, not {self.member_width}")
         if min(self.huber_px, self.gnss_sigma_xy, self.gnss_sigma_z, self.gimbal_sigma_deg,

@@ -404,7 +404,8 @@ def build_report(
         },
         "clusters": len(products.clusters),
         "timings": products.report.get("timings", {}),
-        "bundle_adjustment": bundle_summary(products),
+        "bundle_adjustment": {**bundle_summary(products),
+                              "final": products.report.get("final_adjustment", {"status": "off"})},
         "residuals": residual_summary(e),
         "quality": quality,
         "products": {

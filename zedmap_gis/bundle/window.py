@@ -40,6 +40,7 @@ from ..matching import FeatureStore, match_window
 from ..model import Anchors, BAStats, CameraModel, Cluster, Frame, Pose, WindowResult
 from ..stages import BAProblem, BundleAdjuster, BundleParams, Matcher, MatcherParams
 from .anchors import make_anchors, save_anchors
+from .final import FinalAdjustment, WindowTracks, adjust_globally, moved_with
 from .triangulate import max_ray_angle, triangulate_tracks
 
 NADIR = np.array([0.0, 0.0, -1.0])
@@ -105,10 +106,10 @@ class WindowSolver:
         self._kp_pid: dict[int, np.ndarray] = {}
         self._posed: dict[int, Pose] = {}
         self._camera: CameraModel | None = None
-        # Diagnostics (off by default: it grows with the flight): set to a list and every
-        # solved window appends its tie-points there (see :meth:`_remember`), e.g. for
-        # benchmarks/bench_global_ba.py.
-        self.track_log: list[dict[str, Any]] | None = None
+        # Every solved window's tie-points, for the final adjustment (it grows with the
+        # flight: kept only when that is on, or when a caller sets a list, e.g.
+        # benchmarks/bench_global_ba.py; see :meth:`_remember`).
+        self.track_log: list[WindowTracks] | None = [] if params.final_adjustment else None
         self._pending: tuple[Any, ...] | None = None  # members of the last window still to pose
         self._heading_offset: float | None = None
 
@@ -583,18 +584,21 @@ class WindowSolver:
     ) -> None:
         """Add the window's tie-points to the local map and forget old frames.
 
-        With :attr:`track_log` a list, the window's tie-points are also appended to it:
-        ``frames`` (stream indices), ``keypoints`` (T, F) keypoint index of each point in
-        each frame (-1 = not seen), ``points`` (T, 3) model-frame metres, ``uv`` frame ->
-        (K, 2) full-resolution keypoint pixels, ``poses`` the window's poses (model frame).
+        With :attr:`track_log` a list (``bundle_adjuster.final_adjustment``, or set by a
+        caller), the window's tie-points are also appended to it as a
+        :class:`~zedmap_gis.bundle.final.WindowTracks` (full-resolution pixels).
         """
         if self.track_log is not None:
-            self.track_log.append({
-                "frames": list(track_frames), "keypoints": np.array(kp_rows, copy=True),
-                "points": np.array(points, copy=True),
-                "uv": {f: np.array(feats[f].keypoints, copy=True) for f in track_frames},
-                "poses": dict(poses),
-            })
+            t_idx, j_idx = np.nonzero(kp_rows >= 0)
+            uv = np.empty((len(t_idx), 2))
+            for j, f in enumerate(track_frames):
+                sel = j_idx == j
+                uv[sel] = feats[f].keypoints[kp_rows[t_idx[sel], j]]
+            self.track_log.append(WindowTracks(
+                obs_frame=np.asarray(track_frames, dtype=np.int64)[j_idx], obs_point=t_idx.astype(np.int64),
+                obs_uv=uv, points=np.array(points, dtype=float, copy=True), poses=dict(poses),
+                scale=self.store.scales_of(track_frames[0]),
+            ))
         carried_ok = np.isfinite(carried[:, 0])
         gid = np.full(len(points), -1)
         # A carried point keeps its id (found through any anchor frame's lookup).
@@ -800,6 +804,78 @@ class WindowSolver:
         if sum(o.gnss_world is not None for o in obs) < 2:
             return Similarity(), {"status": "no GNSS: local frame"}
         return estimate_similarity(obs, self.params.gnss_sigma_xy, self.params.gnss_sigma_z)
+
+    def adjust_globally(self, frames: dict[int, Frame], windows: list[WindowResult]) -> FinalAdjustment | None:
+        """The final adjustment (:mod:`zedmap_gis.bundle.final`) of every window solved so far.
+
+        The first window's frames stay fixed (they define the model frame, as in
+        the chain); every other adjusted frame gets its GNSS prior at full weight
+        and its attitude prior (model frame, through the current georeference);
+        ``k1``, ``k2`` are shared by the flight when the intrinsics are refined at
+        all (never the focal length). On success the
+        windows' poses (``poses``, and the PnP ``localized`` members moved with
+        their nearest adjusted frame) and cameras are replaced in place, and
+        the georeference observations follow; otherwise nothing changes and
+        ``None`` is returned (the reason is logged).
+        """
+        self.localize_pending()
+        log = self.track_log or []
+        n_frames = len({f for tr in log for f in tr.poses})
+        if not log or self._camera is None:
+            return None
+        if n_frames > self.params.final_max_frames:
+            self.log("final_adjustment", level="warning", status="skipped",
+                     message=f"final adjustment skipped: {n_frames} frames (bundle_adjuster.final_max_frames = "
+                     f"{self.params.final_max_frames})")
+            return None
+        gs = self.georef.s
+        sig = np.array([self.params.gnss_sigma_xy] * 2 + [self.params.gnss_sigma_z]) / gs
+        priors, axes = {}, {}
+        for f in {f for tr in log for f in tr.poses}:
+            g = self._gnss_model(frames[f])
+            if g is not None:
+                priors[f] = (g, sig)
+            a, s_a = self._prior_axis(frames[f])
+            axes[f] = (self.georef.R.T @ a, s_a)
+        # The first window's frames stay fixed, as they are for the chain: they define the
+        # model frame. With a free gauge and GNSS of metres, LM wanders along the block's
+        # weak directions (simulated demo: camera centres 1.3 -> 5.4 cm after a similarity).
+        fixed = set(log[0].poses)
+        refine = tuple(n for n in self._refine_names(self._camera, anchored=True) if n != "f")
+        t = time.perf_counter()
+        try:
+            result = adjust_globally(
+                log, self.backend, self._camera, priors, axes, refine, self.params.huber_px,
+                self.params.max_iterations, self.params.max_reprojection_px, fixed=fixed,
+            )
+        except Exception as exc:  # the windows' poses stay: a failed refinement loses nothing
+            self.log("final_adjustment", level="warning", status="failed",
+                     message=f"final adjustment failed ({type(exc).__name__}: {exc}); the windows' poses are kept")
+            return None
+        finally:
+            self.timer("final_adjustment", time.perf_counter() - t)
+        if result is None:
+            self.log("final_adjustment", level="warning", status="rejected",
+                     message="final adjustment did not converge below the windows' error; their poses are kept")
+            return None
+        new = result.poses
+        for w in windows:
+            if w.fallback:
+                continue
+            old = dict(w.poses)
+            w.poses = {f: new.get(f, p) for f, p in old.items()}
+            for m, p in list(w.localized.items()):
+                ref = min((f for f in old if f in new), key=lambda f: abs(f - m), default=None)
+                if ref is not None:
+                    w.localized[m] = moved_with(p, old[ref], new[ref])
+            if w.camera is not None:
+                w.camera = dataclasses.replace(w.camera, k1=result.camera.k1, k2=result.camera.k2)
+            for f, p in {**w.localized, **w.poses}.items():
+                if f in self.georef_obs:
+                    self._observe_georef(frames[f], p)
+        self._camera = result.camera
+        self.log("final_adjustment", status="ok", **result.stats)
+        return result
 
     def _learn_heading(self, frames: dict[int, Frame], poses: dict[int, Pose]) -> None:
         """Camera yaw relative to the direction of travel, for frames without heading metadata."""
