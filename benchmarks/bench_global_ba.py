@@ -204,7 +204,8 @@ def main() -> int:
 
     rows = []
     sim, row = bending(poses0, frames, params)
-    row.update(variant="windows (the pipeline)", focal_px=cam.fx, k1=cam.k1, k2=cam.k2, seconds=0.0)
+    row.update(variant="windows (the pipeline)", focal_px=cam.fx, k1=cam.k1, k2=cam.k2, k3=cam.k3, p1=cam.p1,
+               p2=cam.p2, cx_px=cam.cx, cy_px=cam.cy, seconds=0.0)
     if tree is not None:
         row["reference"] = against_reference(sim.apply(pts0) + origin, ref, tree)
     rows.append(row)
@@ -218,7 +219,9 @@ def main() -> int:
         sol = solver.backend.solve(problem)
         sim, row = bending(sol.poses, frames, params)
         row.update(variant=f"global BA, refine {'+'.join(refine) or 'nothing'}", focal_px=sol.camera.fx / s,
-                   k1=sol.camera.k1, k2=sol.camera.k2, seconds=time.perf_counter() - t,
+                   k1=sol.camera.k1, k2=sol.camera.k2, k3=sol.camera.k3, p1=sol.camera.p1, p2=sol.camera.p2,
+                   cx_px=(sol.camera.cx + 0.5) / s - 0.5, cy_px=(sol.camera.cy + 0.5) / s - 0.5,
+                   seconds=time.perf_counter() - t,
                    rmse_px=[sol.rmse_initial, sol.rmse_final], converged=bool(sol.converged))
         if tree is not None:
             row["reference"] = against_reference(sim.apply(sol.points) + origin, ref, tree)
@@ -241,15 +244,17 @@ def main() -> int:
     args.results.mkdir(parents=True, exist_ok=True)
     (args.results / f"global_ba_{name}.json").write_text(json.dumps(doc, indent=1, default=float))
     print(f"{name}: {len(poses0)} adjusted frames, {len(pts0)} merged tie-points, {len(of)} observations")
-    print("| variant | focal px | k1 | axis gradient x / y deg per 100 m | max tilt deg | GNSS rmse xy / z m |"
+    print("| variant | focal px | principal point px | k1 | axis gradient x / y deg per 100 m | max tilt deg "
+          "| GNSS rmse xy / z m |"
           " vs reference: median dz / NMAD m, plane tilt deg | s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         rf = r.get("reference")
         ref_txt = f"{rf['median_dz_m']:.2f} / {rf['nmad_m']:.3f}, {rf['plane_tilt_deg']:.2f}" if rf else ""
-        print(f"| {r['variant']} | {r['focal_px']:.1f} | {r['k1']:.4f} | {r['axis_gradient_x_deg_per_100m']:.2f} / "
-              f"{r['axis_gradient_y_deg_per_100m']:.2f} | {r['max_tilt_deg']:.2f} | {r['gnss_rmse_xy_m']:.2f} / "
-              f"{r['gnss_rmse_z_m']:.2f} | {ref_txt} | {r['seconds']:.1f} |")
+        print(f"| {r['variant']} | {r['focal_px']:.1f} | {r['cx_px']:.1f}, {r['cy_px']:.1f} | {r['k1']:.4f} | "
+              f"{r['axis_gradient_x_deg_per_100m']:.2f} / {r['axis_gradient_y_deg_per_100m']:.2f} | "
+              f"{r['max_tilt_deg']:.2f} | {r['gnss_rmse_xy_m']:.2f} / {r['gnss_rmse_z_m']:.2f} | {ref_txt} | "
+              f"{r['seconds']:.1f} |")
     return 0
 
 

@@ -384,3 +384,47 @@ def test_listing_plugins_imports_no_solver_package() -> None:
     assert out.stdout.strip() == "[]"
     names = load_registry().names("bundle_adjuster")
     assert {"scipy", "gtsam", "colmap"} <= set(names)
+
+
+def test_projection_jacobians_of_every_intrinsic() -> None:
+    """The shared projection's intrinsic columns (principal point, radial and tangential
+    distortion) against finite differences, in pixels per unit."""
+    import dataclasses as dc
+
+    from zedmap_plugins.bundle.projection import INTRINSIC_NAMES, Intrinsics, project
+
+    rng = np.random.default_rng(5)
+    M = 64
+    R = np.broadcast_to(small_rotation(np.array([0.02, -0.01, 0.03])), (M, 3, 3)).copy()
+    C = np.zeros((M, 3))
+    X = np.column_stack([rng.normal(0, 4, (M, 2)), rng.uniform(8, 12, M)])
+    K = Intrinsics(800.0, 800.0, 400.0, 300.0, -0.1, 0.05, 0.001, -0.002, 0.01)
+    names = tuple(n for n in INTRINSIC_NAMES if n != "f")
+    assert set(names) == {"k1", "k2", "k3", "cx", "cy", "p1", "p2"}
+    uv, _, J = project(R, C, X, K, jacobians=True, refine=names)
+    for i, n in enumerate(names):
+        h = 1e-6
+        uv2, _, _ = project(R, C, X, dc.replace(K, **{n: getattr(K, n) + h}))
+        assert np.abs((uv2 - uv) / h - J["intr"][:, :, i]).max() < 1e-4, n
+
+
+def test_principal_point_and_tangential_distortion_are_recovered() -> None:
+    """The scipy backend estimates the principal point and p1, p2 shared by a window's frames."""
+    from zedmap_plugins.bundle.scipy_ba import ScipyBundleAdjuster, ScipyBundleParams
+
+    w = window(n_cams=3, n_points=1000, case="intrinsics", seed=3)
+    true = dataclasses.replace(w.true_camera, cx=w.true_camera.cx + 6.0, cy=w.true_camera.cy - 4.0,
+                               p1=0.002, p2=-0.001)
+    p = w.problem
+    # Observations made by the true camera (principal point and tangential terms included).
+    from zedmap_plugins.bundle.projection import project
+    from zedmap_plugins.bundle.schur_lm import intrinsics_of
+
+    Rm = np.stack([w.true_poses[f].R for f in p.obs_frame])
+    Cm = np.stack([w.true_poses[f].C for f in p.obs_frame])
+    uv, _, _ = project(Rm, Cm, w.true_points[p.obs_point], intrinsics_of(true))
+    problem = dataclasses.replace(p, obs_uv=uv, refine_intrinsics=("f", "k1", "k2", "cx", "cy", "p1", "p2"))
+    sol = ScipyBundleAdjuster(ScipyBundleParams()).solve(problem)
+    assert sol.converged, sol.message
+    assert abs(sol.camera.cx - true.cx) < 0.5 and abs(sol.camera.cy - true.cy) < 0.5
+    assert abs(sol.camera.p1 - true.p1) < 3e-4 and abs(sol.camera.p2 - true.p2) < 3e-4

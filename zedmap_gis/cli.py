@@ -20,7 +20,7 @@ from .errors import ZedmapError
 from .progress import Progress
 
 # Commands listed first in the help; any other module in zedmap_gis/commands follows.
-COMMAND_ORDER = ("run", "watch", "demo", "simulate", "evaluate", "plugins", "qgis_plugin")
+COMMAND_ORDER = ("run", "watch", "demo", "simulate", "evaluate", "calibrate", "plugins", "qgis_plugin")
 
 
 def command_modules() -> list[str]:
@@ -38,6 +38,7 @@ examples:
   zedmap watch incoming/ -o live --idle-timeout 120
   zedmap simulate sim --frames 20 --strips 2 --seed 1
   zedmap evaluate out/dsm.tif --reference sim/truth/dsm.tif
+  zedmap calibrate flight/images -o calib   camera.json for --camera next time
   zedmap plugins --json
 
 Run 'zedmap COMMAND --help' for the options of a command.

@@ -256,7 +256,7 @@ class Runner:
                     self.log.warning(
                         f"intrinsics guessed from EXIF ({self._flight_camera.source}, "
                         f"f = {self._flight_camera.fx:.1f} px): give a camera file (--camera) "
-                        "for calibrated values",
+                        "for calibrated values ('zedmap calibrate' makes one from a flight)",
                         path=str(path),
                     )
             frame.camera = self._flight_camera
@@ -695,6 +695,7 @@ class Runner:
         """Adjust every window together (``bundle_adjuster.final_adjustment``), then move the
         saved depth maps to the refined poses and fuse them again, so that the products
         and the cameras agree."""
+        from .bundle.final import with_intrinsics
         from .depth import load_depth, save_depth
 
         self.progress.message("zedmap: adjusting every window together")
@@ -714,10 +715,10 @@ class Runner:
             if pose is None:
                 continue
             depth = load_depth(Path(rec["path"]))
-            # Only the pose moves: the depths were measured along the rays of the map's
-            # own camera (the refined k1, k2 changed Brighton's fused cloud by nothing
-            # measurable, 0.261 against 0.260 m median distance to the reference).
+            # The map's pixels keep their depths; their rays follow the refined camera and pose
+            # (a principal point that moves by tens of pixels turns the rays by a degree).
             depth.pose = pose
+            depth.camera = with_intrinsics(depth.camera, result.camera)
             save_depth(Path(rec["path"]), depth)
         if self.stop_after == "all":
             sc = self.config.fuser

@@ -109,7 +109,13 @@ class BundleParams:
     priors at full weight and radial distortion shared by the flight, then
     re-fuse the depth maps with the refined poses
     (:mod:`zedmap_gis.bundle.final`); skipped beyond ``final_max_frames``
-    adjusted frames.
+    adjusted frames. ``final_intrinsics``: the intrinsics it refines, shared
+    by the flight, when the windows refine theirs (``refine_intrinsics``, by
+    default for intrinsics guessed from EXIF): a comma-separated subset of
+    ``k1, k2, k3, cx, cy, p1, p2`` (the focal length is left out on purpose:
+    over flat ground it trades against the height above ground). With the
+    first window held fixed, the principal point cannot move far from the one
+    the windows assumed; ``zedmap calibrate`` estimates it with a free gauge.
     """
 
     huber_px: float = 1.5
@@ -129,6 +135,7 @@ class BundleParams:
     nadir_sigma_deg: float = 3.0
     final_adjustment: bool = False
     final_max_frames: int = 500
+    final_intrinsics: str = "k1,k2"
 
     def __post_init__(self) -> None:
         if not 0 <= self.anchor_frames <= 5:
@@ -137,6 +144,10 @@ class BundleParams:
             raise ValueError(f"held_anchor_frames must be 0 to 5, not {self.held_anchor_frames}")
         if self.refine_intrinsics not in ("auto", "none", "radial", "focal+radial"):
             raise ValueError("refine_intrinsics must be auto, none, radial or focal+radial")
+        bad = [n for n in self.final_intrinsics.replace(" ", "").split(",")
+               if n and n not in ("f", "k1", "k2", "k3", "cx", "cy", "p1", "p2")]
+        if bad:
+            raise ValueError(f"final_intrinsics: unknown intrinsics {bad}; choose from k1, k2, k3, cx, cy, p1, p2")
         if self.final_max_frames < 3:
             raise ValueError(f"final_max_frames must be at least 3, not {self.final_max_frames}")
         if self.member_width < 0:

@@ -3,7 +3,8 @@
 Pose convention: world-to-camera ``R`` and centre ``C`` (metres), so that
 ``X_cam = R (X - C)``. Rotation updates are left perturbations in the camera
 frame, ``R <- exp([dtheta]x) R``. Intrinsic updates act on a focal *scale*
-``s`` (``fx = s fx0``, ``fy = s fy0``) and on ``k1``, ``k2``.
+``s`` (``fx = s fx0``, ``fy = s fy0``), on the principal point ``cx``, ``cy``
+(pixels) and on the Brown coefficients ``k1``, ``k2``, ``k3``, ``p1``, ``p2``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ class Intrinsics:
     k3: float = 0.0
 
 
-INTRINSIC_NAMES = ("f", "k1", "k2")
+INTRINSIC_NAMES = ("f", "k1", "k2", "cx", "cy", "p1", "p2", "k3")
 
 
 def project(
@@ -95,6 +96,16 @@ def project(
             cols.append(np.stack([K.fx * x * r2, K.fy * y * r2], axis=1))
         elif name == "k2":
             cols.append(np.stack([K.fx * x * r2 * r2, K.fy * y * r2 * r2], axis=1))
+        elif name == "k3":
+            cols.append(np.stack([K.fx * x * r2**3, K.fy * y * r2**3], axis=1))
+        elif name == "cx":
+            cols.append(np.stack([np.ones(M), np.zeros(M)], axis=1))
+        elif name == "cy":
+            cols.append(np.stack([np.zeros(M), np.ones(M)], axis=1))
+        elif name == "p1":
+            cols.append(np.stack([K.fx * 2.0 * x * y, K.fy * (r2 + 2.0 * y * y)], axis=1))
+        elif name == "p2":
+            cols.append(np.stack([K.fx * (r2 + 2.0 * x * x), K.fy * 2.0 * x * y], axis=1))
         else:
             raise ValueError(f"cannot refine intrinsic {name!r}; choose from {INTRINSIC_NAMES}")
     j_intr = np.stack(cols, axis=2) if cols else np.zeros((M, 2, 0))

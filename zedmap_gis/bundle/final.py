@@ -6,10 +6,14 @@ views. Once the stream has ended, every window's tie-points are adjusted
 together: the points that share an observation (the same pixel of the same
 frame) are merged, every adjusted frame gets its GNSS prior at full weight
 (the windows divide it by ``anchored_prior_factor``) and its attitude prior,
-and the radial distortion (``k1``, ``k2``) is shared by the whole flight when
-the intrinsics were guessed. The focal length is left alone: over flat ground
-it trades against the height above ground, and a global refinement drives it
-far off (Toledo: 1405 -> 1043 px; see benchmarks/README.md).
+and the intrinsics (``bundle_adjuster.final_intrinsics``, radial distortion by
+default) are shared by the whole flight when they were guessed. With a free
+gauge (``zedmap calibrate``), the same adjustment self-calibrates the camera,
+principal point and tangential distortion included: a three-frame window
+cannot separate the principal point from its tilt, the whole flight can, and
+a serpentine one best (opposite headings shift the ground opposite ways). The focal length is left alone: over flat
+ground it trades against the height above ground, and a global refinement
+drives it far off (Toledo: 1405 -> 1043 px; see benchmarks/README.md).
 
 Units: model-frame metres for poses and points (world-to-camera rotations,
 camera centres), full-resolution pixels for observations; the problem itself
@@ -184,10 +188,14 @@ def adjust_globally(
     }
     if not sol.converged or not np.isfinite(sol.rmse_final) or sol.rmse_final > rmse_initial:
         return None
-    full = dataclasses.replace(camera, k1=sol.camera.k1, k2=sol.camera.k2,
-                               fx=sol.camera.fx / sx, fy=sol.camera.fy / sy)
+    full = dataclasses.replace(
+        camera, fx=sol.camera.fx / sx, fy=sol.camera.fy / sy, cx=(sol.camera.cx + 0.5) / sx - 0.5,
+        cy=(sol.camera.cy + 0.5) / sy - 0.5, k1=sol.camera.k1, k2=sol.camera.k2, k3=sol.camera.k3,
+        p1=sol.camera.p1, p2=sol.camera.p2,
+    )
     shift = [float(np.linalg.norm(sol.poses[f].C - poses[f].C)) for f in poses]
-    stats.update(k1=float(full.k1), k2=float(full.k2), max_centre_shift=max(shift),
+    stats.update(k1=float(full.k1), k2=float(full.k2), k3=float(full.k3), p1=float(full.p1), p2=float(full.p2),
+                 cx=float(full.cx), cy=float(full.cy), max_centre_shift=max(shift),
                  median_centre_shift=float(np.median(shift)))
     return FinalAdjustment(poses=dict(sol.poses), camera=full, stats=stats)
 
@@ -203,3 +211,14 @@ def moved_with(pose: Pose, ref_old: Pose, ref_new: Pose) -> Pose:
     C = dR @ (pose.C - ref_old.C) + ref_new.C
     R = pose.R @ dR.T
     return Pose(R=R, C=C)
+
+
+def with_intrinsics(camera: CameraModel, refined: CameraModel) -> CameraModel:
+    """``camera`` (any resolution) with the focal length, principal point and distortion
+    of ``refined`` (any resolution of the same sensor): pixels scale with the width,
+    in OpenCV's pixel-centre convention; distortion coefficients are unitless."""
+    s = camera.width / refined.width
+    return dataclasses.replace(
+        camera, fx=refined.fx * s, fy=refined.fy * s, cx=(refined.cx + 0.5) * s - 0.5,
+        cy=(refined.cy + 0.5) * s - 0.5, k1=refined.k1, k2=refined.k2, k3=refined.k3, p1=refined.p1, p2=refined.p2,
+    )

@@ -40,7 +40,7 @@ from ..matching import FeatureStore, match_window
 from ..model import Anchors, BAStats, CameraModel, Cluster, Frame, Pose, WindowResult
 from ..stages import BAProblem, BundleAdjuster, BundleParams, Matcher, MatcherParams
 from .anchors import make_anchors, save_anchors
-from .final import FinalAdjustment, WindowTracks, adjust_globally, moved_with
+from .final import FinalAdjustment, WindowTracks, adjust_globally, moved_with, with_intrinsics
 from .triangulate import max_ray_angle, triangulate_tracks
 
 NADIR = np.array([0.0, 0.0, -1.0])
@@ -805,14 +805,51 @@ class WindowSolver:
             return Similarity(), {"status": "no GNSS: local frame"}
         return estimate_similarity(obs, self.params.gnss_sigma_xy, self.params.gnss_sigma_z)
 
+    def _global_priors(
+        self, frames: dict[int, Frame], log: list[WindowTracks]
+    ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[int, tuple[np.ndarray, float]]]:
+        """GNSS priors at full weight and attitude priors (model frame) of every frame in ``log``."""
+        gs = self.georef.s
+        sig = np.array([self.params.gnss_sigma_xy] * 2 + [self.params.gnss_sigma_z]) / gs
+        priors, axes = {}, {}
+        for f in {f for tr in log for f in tr.poses}:
+            g = self._gnss_model(frames[f])
+            if g is not None:
+                priors[f] = (g, sig)
+            a, s_a = self._prior_axis(frames[f])
+            axes[f] = (self.georef.R.T @ a, s_a)
+        return priors, axes
+
+    def calibrate(self, frames: dict[int, Frame], refine: tuple[str, ...]) -> FinalAdjustment | None:
+        """Self-calibration of the camera from every window's tie-points (``zedmap calibrate``).
+
+        One adjustment of the whole flight with the intrinsics ``refine`` shared
+        by it (see :data:`zedmap_plugins.bundle.projection.INTRINSIC_NAMES`) and a
+        free gauge: the GNSS priors (at least three) and attitude priors hold
+        it, so no frame keeps the principal point the windows assumed. Its poses
+        are not used (the gauge may wander along the block's weak directions,
+        see :meth:`adjust_globally`); only its camera is, for a new run. The
+        windows are left unchanged. Needs :attr:`track_log`.
+        """
+        self.localize_pending()
+        log = self.track_log or []
+        if not log or self._camera is None:
+            return None
+        priors, axes = self._global_priors(frames, log)
+        fixed = set() if len(priors) >= 3 else set(log[0].poses)
+        return adjust_globally(
+            log, self.backend, self._camera, priors, axes, refine, self.params.huber_px,
+            self.params.max_iterations, self.params.max_reprojection_px, fixed=fixed,
+        )
+
     def adjust_globally(self, frames: dict[int, Frame], windows: list[WindowResult]) -> FinalAdjustment | None:
         """The final adjustment (:mod:`zedmap_gis.bundle.final`) of every window solved so far.
 
         The first window's frames stay fixed (they define the model frame, as in
         the chain); every other adjusted frame gets its GNSS prior at full weight
         and its attitude prior (model frame, through the current georeference);
-        ``k1``, ``k2`` are shared by the flight when the intrinsics are refined at
-        all (never the focal length). On success the
+        ``bundle_adjuster.final_intrinsics`` (``k1``, ``k2`` by default) are shared
+        by the flight when the windows refine intrinsics at all. On success the
         windows' poses (``poses``, and the PnP ``localized`` members moved with
         their nearest adjusted frame) and cameras are replaced in place, and
         the georeference observations follow; otherwise nothing changes and
@@ -828,20 +865,13 @@ class WindowSolver:
                      message=f"final adjustment skipped: {n_frames} frames (bundle_adjuster.final_max_frames = "
                      f"{self.params.final_max_frames})")
             return None
-        gs = self.georef.s
-        sig = np.array([self.params.gnss_sigma_xy] * 2 + [self.params.gnss_sigma_z]) / gs
-        priors, axes = {}, {}
-        for f in {f for tr in log for f in tr.poses}:
-            g = self._gnss_model(frames[f])
-            if g is not None:
-                priors[f] = (g, sig)
-            a, s_a = self._prior_axis(frames[f])
-            axes[f] = (self.georef.R.T @ a, s_a)
+        priors, axes = self._global_priors(frames, log)
         # The first window's frames stay fixed, as they are for the chain: they define the
         # model frame. With a free gauge and GNSS of metres, LM wanders along the block's
         # weak directions (simulated demo: camera centres 1.3 -> 5.4 cm after a similarity).
         fixed = set(log[0].poses)
-        refine = tuple(n for n in self._refine_names(self._camera, anchored=True) if n != "f")
+        refine = tuple(n for n in self.params.final_intrinsics.replace(" ", "").split(",") if n) \
+            if self._refine_names(self._camera, anchored=True) else ()
         t = time.perf_counter()
         try:
             result = adjust_globally(
@@ -869,7 +899,7 @@ class WindowSolver:
                 if ref is not None:
                     w.localized[m] = moved_with(p, old[ref], new[ref])
             if w.camera is not None:
-                w.camera = dataclasses.replace(w.camera, k1=result.camera.k1, k2=result.camera.k2)
+                w.camera = with_intrinsics(w.camera, result.camera)
             for f, p in {**w.localized, **w.poses}.items():
                 if f in self.georef_obs:
                     self._observe_georef(frames[f], p)

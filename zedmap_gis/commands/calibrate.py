@@ -1,0 +1,138 @@
+"""``zedmap calibrate``: self-calibrate the camera from a flight, for ``--camera`` next time.
+
+Intrinsics guessed from EXIF (focal length and sensor size) put the principal
+point at the image centre and start without distortion; the three-frame
+windows then refine the radial distortion on a few views each. This command
+runs the pipeline up to bundle adjustment, adjusts every window's tie-points
+together with the intrinsics shared by the flight (principal point, radial
+and tangential distortion; the focal length only with ``--intrinsics``
+naming ``f``) and a free gauge held by the GNSS and attitude priors, and
+writes ``OUT/camera.json`` (the format ``--camera`` reads) and
+``OUT/calibration.json`` (what changed, reprojection errors, GNSS agreement
+before and after). A calibration holds for the camera and its image size:
+reuse it for every flight of that drone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..bundle.final import with_intrinsics
+from ..errors import ZedmapError
+from ..frames.intrinsics import write_camera_file
+from ..georef import GeorefObservation, estimate_similarity
+from ..io.atomic import write_json_atomic
+from ..plugins import load_registry
+from ..progress import Progress
+from ..runner import Runner
+from ._pipeline_args import add_pipeline_args, config_from_args
+
+DEFAULT_INTRINSICS = "cx,cy,k1,k2,k3,p1,p2"
+ALLOWED = ("f", "cx", "cy", "k1", "k2", "k3", "p1", "p2")
+
+
+def register(sub: Any, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        parents=[common],
+        help="self-calibrate the camera from a flight (writes OUT/camera.json for --camera)",
+        description=__doc__.split("\n\n")[1].replace("\n", " "),
+        epilog=(
+            "examples:\n"
+            "  zedmap calibrate flight/images -o calib\n"
+            "  zedmap run next_flight/images -o out --camera calib/camera.json\n"
+            "  zedmap calibrate images -o calib --intrinsics cx,cy,k1,k2\n"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_pipeline_args(p)
+    p.add_argument("--intrinsics", default=DEFAULT_INTRINSICS,
+                   help=f"intrinsics to estimate, comma separated, from {', '.join(ALLOWED)} "
+                   f"(default {DEFAULT_INTRINSICS}; the focal length is badly determined over flat ground)")
+    p.set_defaults(func=run, stop_after="ba")
+
+
+def _gnss_agreement(poses: dict[int, Any], runner: Runner) -> dict[str, float]:
+    """RMSE (metres) of the camera centres against GNSS after the georeferencing similarity."""
+    solver = runner._solver
+    obs = []
+    for f, p in poses.items():
+        a, s_a = solver._prior_axis(runner.frames[f])
+        obs.append(GeorefObservation(center_model=p.C.copy(), gnss_world=runner.frames[f].position,
+                                     axis_model=p.R[2].copy(), axis_prior=a, axis_sigma=s_a))
+    _, st = estimate_similarity(obs, solver.params.gnss_sigma_xy, solver.params.gnss_sigma_z)
+    return {k: st[k] for k in ("rmse_xy_m", "rmse_z_m") if k in st}
+
+
+def run(args: argparse.Namespace, progress: Progress) -> int:
+    refine = tuple(n.strip() for n in str(args.intrinsics).split(",") if n.strip())
+    bad = [n for n in refine if n not in ALLOWED]
+    if bad or not refine:
+        raise ZedmapError(f"--intrinsics: choose from {', '.join(ALLOWED)}, not {','.join(bad) or 'nothing'}")
+    args.stop_after = "ba"
+    registry = load_registry()
+    cfg = config_from_args(args, registry, source="folder")
+    src = registry.create("frame_source", cfg.frame_source.name, cfg.frame_source.params, None)
+    paths = list(src.paths(args.images))
+    out = Path(args.output)
+    runner = Runner(cfg, registry, out, progress=progress, stop_after="ba")
+    solver = runner._window_solver()
+    solver.track_log = []
+    summary = runner.run(paths, total=sum(1 for p in paths if isinstance(p, Path)))
+    windows = [w for w in summary.windows if not w.fallback]
+    if not windows or solver._camera is None:
+        raise ZedmapError("no bundle-adjustment window succeeded: nothing to calibrate from", args.images)
+    if sum(f.position is not None for f in runner.frames.values()) < 3:
+        raise ZedmapError("calibration needs GNSS positions on at least three frames", args.images)
+    progress.message("zedmap: adjusting every window together, with the intrinsics free")
+    t = time.monotonic()
+    before_cam = solver._camera
+    result = solver.calibrate(runner.frames, refine)
+    if result is None:
+        raise ZedmapError("the calibration did not converge below the windows' reprojection error", args.images)
+    frames = list(runner.frames.values())
+    cam = with_intrinsics(dataclass_camera(before_cam, frames[0].width, frames[0].height), result.camera)
+    tmp = out / "camera.json.tmp"
+    write_camera_file(tmp, cam)
+    tmp.replace(out / "camera.json")
+    window_poses = {f: p for w in windows for f, p in w.poses.items()}
+    doc = {
+        "format": "zedmap-calibration",
+        "version": 1,
+        "images": str(args.images),
+        "frames": len(result.poses),
+        "refined": list(refine),
+        "camera_before": before_cam.to_dict(),
+        "camera": cam.to_dict(),
+        "principal_point_shift_px": [cam.cx - before_cam.cx, cam.cy - before_cam.cy],
+        "gnss_agreement_before": _gnss_agreement(window_poses, runner),
+        "gnss_agreement_after": _gnss_agreement(result.poses, runner),
+        "adjustment": result.stats,
+        "seconds": round(time.monotonic() - t, 3),
+    }
+    write_json_atomic(out / "calibration.json", doc)
+    if not args.quiet:
+        b, a = doc["gnss_agreement_before"], doc["gnss_agreement_after"]
+        print(f"zedmap calibrate: {len(result.poses)} frames, reprojection "
+              f"{result.stats['rmse_initial_px']:.3f} -> {result.stats['rmse_final_px']:.3f} px")
+        print(f"  principal point ({before_cam.cx:.1f}, {before_cam.cy:.1f}) -> ({cam.cx:.1f}, {cam.cy:.1f}) px; "
+              f"k1 {cam.k1:+.4f} k2 {cam.k2:+.4f} k3 {cam.k3:+.4f} p1 {cam.p1:+.5f} p2 {cam.p2:+.5f}; "
+              f"f {cam.fx:.1f} px")
+        print(f"  camera centres against GNSS: {b.get('rmse_xy_m', np.nan):.2f} -> {a.get('rmse_xy_m', np.nan):.2f} m "
+              f"horizontal, {b.get('rmse_z_m', np.nan):.2f} -> {a.get('rmse_z_m', np.nan):.2f} m vertical")
+        print(f"  camera file      {out / 'camera.json'}   (use: zedmap run IMAGES -o OUT --camera "
+              f"{out / 'camera.json'})")
+        print(f"  details          {out / 'calibration.json'}")
+    return 0
+
+
+def dataclass_camera(camera: Any, width: int, height: int) -> Any:
+    """``camera`` at the frames' full resolution (the solver's camera already is)."""
+    if camera.width == width and camera.height == height:
+        return camera
+    return camera.scaled_to_width(width)
