@@ -34,7 +34,8 @@ from zedmap_qgis import backends, commands, process, report_html  # noqa: E402
 ZEDMAP = str(Path(sys.executable).with_name("zedmap"))
 QGIS_PROCESS = "/usr/bin/qgis_process.bin"
 SYSTEM_PYTHON = "/usr/bin/python3"
-ALGORITHMS = ("zedmap:reconstruct", "zedmap:live", "zedmap:dsmquality", "zedmap:markererrors", "zedmap:simulate")
+ALGORITHMS = ("zedmap:reconstruct", "zedmap:live", "zedmap:calibrate", "zedmap:dsmquality", "zedmap:markererrors",
+              "zedmap:simulate")
 # ETRS89 / UTM 33N: not the simulator's EPSG:32633, so the CRS the DSM ends up in shows that the
 # algorithm's CRS parameter reached zedmap run.
 OUTPUT_CRS = "EPSG:25833"
@@ -112,6 +113,19 @@ def test_watch_command_matches_the_cli_parser() -> None:
     assert (args.idle_timeout, args.pause_intervals) == (90.0, 2.5)
     bare = commands.watch_command("zedmap", "i", "o")
     assert bare == ["zedmap", "watch", "i", "-o", "o", "--progress", "json"]
+
+
+def test_calibrate_command_matches_the_cli_parser() -> None:
+    """The calibration algorithm's command line is one ``zedmap calibrate`` accepts."""
+    from zedmap_gis.cli import build_parser
+
+    cmd = commands.calibrate_command(ZEDMAP, "imgs", "calib", gnss="g.csv", camera="c.json", intrinsics="cx,cy,k1")
+    assert cmd[:7] == [ZEDMAP, "calibrate", "imgs", "-o", "calib", "--progress", "json"]
+    args = build_parser().parse_args(cmd[1:])
+    assert (args.command, str(args.images), str(args.output)) == ("calibrate", "imgs", "calib")
+    assert (args.gnss, args.camera, args.intrinsics) == ("g.csv", "c.json", "cx,cy,k1")
+    assert commands.calibrate_command("zedmap", "i", "o") == ["zedmap", "calibrate", "i", "-o", "o", "--progress",
+                                                              "json"]
 
 
 def test_numbers_round_trip() -> None:
@@ -530,6 +544,7 @@ def test_qgis_lists_the_algorithms(qgis_env: dict) -> None:
     names = {k: v["name"] for k, v in provider["algorithms"].items()}
     assert names["zedmap:reconstruct"] == "Reconstruct from UAV images"
     assert names["zedmap:live"] == "Live mapping (watch a folder)"
+    assert names["zedmap:calibrate"] == "Calibrate the camera from a flight"
     assert names["zedmap:dsmquality"] == "DSM quality metrics"
     assert names["zedmap:markererrors"] == "Marker distance errors"
     assert names["zedmap:simulate"] == "Simulate a flight"
@@ -563,6 +578,23 @@ def test_qgis_simulate(qgis_env: dict, sim: dict) -> None:
     assert any("zedmap simulate" in line or " simulate " in line for line in sim["log"]["info"])
     layers = open_rasters(qgis_env, r["TRUTH_DSM"])
     assert layers[0]["valid"] and layers[0]["crs"] == "EPSG:32633"
+
+
+@qgis
+def test_qgis_calibrate_writes_a_camera_file(qgis_env: dict, sim: dict, tmp_path: Path) -> None:
+    """The simulated camera's principal point is at the centre: the calibration, started from
+    the EXIF guess, keeps it there and writes a camera file that ``--camera`` reads."""
+    from zedmap_gis.frames.intrinsics import read_camera_file
+
+    r = sim["results"]
+    res = qgis_json(qgis_run(qgis_env, "zedmap:calibrate", IMAGES=r["IMAGES"], GNSS=r["GNSS_CSV"],
+                             OUTPUT_FOLDER=tmp_path / "calib"))
+    out = res["results"]
+    cam = read_camera_file(out["CAMERA_FILE"])
+    truth = read_camera_file(r["CAMERA"])
+    assert abs(cam.cx - truth.cx) < 3.0 and abs(cam.cy - truth.cy) < 3.0, (cam, truth)
+    assert Path(out["REPORT"]).is_file() and "principal point" in out["SUMMARY"]
+    assert any("principal point" in line for line in res["log"]["info"])
 
 
 @qgis

@@ -106,6 +106,25 @@ def _pipeline_command(
     return cmd
 
 
+def calibrate_command(
+    exe: str,
+    images: str,
+    output: str,
+    *,
+    gnss: str | None = None,
+    camera: str | None = None,
+    intrinsics: str | None = None,
+) -> list[str]:
+    """``zedmap calibrate IMAGES -o OUT --progress json [...]``: ``gnss`` and ``camera`` (the
+    starting camera) files, ``intrinsics`` the comma-separated names to estimate (None: the
+    command's default); writes OUT/camera.json and OUT/calibration.json."""
+    cmd = [exe, "calibrate", str(images), "-o", str(output), *PROGRESS]
+    for flag, value in (("--gnss", gnss), ("--camera", camera), ("--intrinsics", intrinsics)):
+        if value:
+            cmd += [flag, str(value)]
+    return cmd
+
+
 def evaluate_command(
     exe: str,
     dsm: str,
