@@ -84,3 +84,26 @@ def test_a_calibrated_camera_brings_brighton_closer_to_its_reference(tmp_path: P
     c2c = cloud_to_cloud(est, ref, align="vertical")
     assert c2c["aligned"]["median"] < 0.25, c2c["aligned"]  # 0.338 m with the EXIF guess
     assert abs(c2c["vertical_offset"]) < 2.6, c2c["vertical_offset"]  # -2.99 m with the EXIF guess
+
+
+def test_run_self_calibrate_maps_with_the_calibrated_camera(offset_flight, tmp_path: Path) -> None:
+    """``zedmap run --self-calibrate``: the calibration goes to OUT/calibration/, and the map
+    is made with it (the final cameras carry its principal point)."""
+    truth = read_camera_file(offset_flight.camera_json)
+    guess = truth.__class__(truth.width, truth.height, truth.fx, truth.fy, (truth.width - 1) / 2,
+                            (truth.height - 1) / 2, 0.0, 0.0, 0.0, 0.0, 0.0)
+    write_camera_file(tmp_path / "guess.json", guess)
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "zedmap_gis.cli", "run", str(offset_flight.images_dir), "-o", str(out),
+         "--self-calibrate", "--camera", str(tmp_path / "guess.json"), "--gnss", str(offset_flight.gnss_csv),
+         "--width", "512", "--progress", "none"],
+        capture_output=True, text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "principal point" in proc.stdout and (out / "calibration" / "camera.json").is_file()
+    used = json.loads((out / "used_config.json").read_text())
+    assert Path(used["input"]["camera"]) == (out / "calibration" / "camera.json").resolve()
+    poses = json.loads((out / "poses.json").read_text())["frames"]
+    assert poses and all(abs(f["camera"]["cx"] - truth.cx) < 3.0 for f in poses)
+    assert (out / "dsm.tif").is_file() and (out / "points.laz").is_file()

@@ -69,17 +69,19 @@ def _gnss_agreement(poses: dict[int, Any], runner: Runner) -> dict[str, float]:
     return {k: st[k] for k in ("rmse_xy_m", "rmse_z_m") if k in st}
 
 
-def run(args: argparse.Namespace, progress: Progress) -> int:
-    refine = tuple(n.strip() for n in str(args.intrinsics).split(",") if n.strip())
+def calibrate_flight(
+    args: argparse.Namespace, registry: Any, out: Path, refine: tuple[str, ...], progress: Progress
+) -> tuple[Path, dict[str, Any]]:
+    """Map ``args.images`` up to BA into ``out`` and self-calibrate; returns the camera file
+    written (``out/camera.json``) and the calibration document (``out/calibration.json``).
+    ``args`` are the pipeline arguments (their ``output`` and ``stop_after`` are replaced)."""
     bad = [n for n in refine if n not in ALLOWED]
     if bad or not refine:
         raise ZedmapError(f"--intrinsics: choose from {', '.join(ALLOWED)}, not {','.join(bad) or 'nothing'}")
-    args.stop_after = "ba"
-    registry = load_registry()
+    args = argparse.Namespace(**{**vars(args), "output": out, "stop_after": "ba"})
     cfg = config_from_args(args, registry, source="folder")
     src = registry.create("frame_source", cfg.frame_source.name, cfg.frame_source.params, None)
     paths = list(src.paths(args.images))
-    out = Path(args.output)
     runner = Runner(cfg, registry, out, progress=progress, stop_after="ba")
     solver = runner._window_solver()
     solver.track_log = []
@@ -116,18 +118,31 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         "seconds": round(time.monotonic() - t, 3),
     }
     write_json_atomic(out / "calibration.json", doc)
+    return out / "camera.json", doc
+
+
+def print_calibration(doc: dict[str, Any], out: Path) -> None:
+    """Human summary of a calibration on stdout."""
+    cam, before, adj = doc["camera"], doc["camera_before"], doc["adjustment"]
+    b, a = doc["gnss_agreement_before"], doc["gnss_agreement_after"]
+    print(f"zedmap calibrate: {doc['frames']} frames, reprojection "
+          f"{adj['rmse_initial_px']:.3f} -> {adj['rmse_final_px']:.3f} px")
+    print(f"  principal point ({before['cx']:.1f}, {before['cy']:.1f}) -> ({cam['cx']:.1f}, {cam['cy']:.1f}) px; "
+          f"k1 {cam['k1']:+.4f} k2 {cam['k2']:+.4f} k3 {cam['k3']:+.4f} p1 {cam['p1']:+.5f} p2 {cam['p2']:+.5f}; "
+          f"f {cam['fx']:.1f} px")
+    print(f"  camera centres against GNSS: {b.get('rmse_xy_m', np.nan):.2f} -> {a.get('rmse_xy_m', np.nan):.2f} m "
+          f"horizontal, {b.get('rmse_z_m', np.nan):.2f} -> {a.get('rmse_z_m', np.nan):.2f} m vertical")
+    print(f"  camera file      {out / 'camera.json'}   (use: zedmap run IMAGES -o OUT --camera "
+          f"{out / 'camera.json'})")
+    print(f"  details          {out / 'calibration.json'}")
+
+
+def run(args: argparse.Namespace, progress: Progress) -> int:
+    refine = tuple(n.strip() for n in str(args.intrinsics).split(",") if n.strip())
+    out = Path(args.output)
+    _, doc = calibrate_flight(args, load_registry(), out, refine, progress)
     if not args.quiet:
-        b, a = doc["gnss_agreement_before"], doc["gnss_agreement_after"]
-        print(f"zedmap calibrate: {len(result.poses)} frames, reprojection "
-              f"{result.stats['rmse_initial_px']:.3f} -> {result.stats['rmse_final_px']:.3f} px")
-        print(f"  principal point ({before_cam.cx:.1f}, {before_cam.cy:.1f}) -> ({cam.cx:.1f}, {cam.cy:.1f}) px; "
-              f"k1 {cam.k1:+.4f} k2 {cam.k2:+.4f} k3 {cam.k3:+.4f} p1 {cam.p1:+.5f} p2 {cam.p2:+.5f}; "
-              f"f {cam.fx:.1f} px")
-        print(f"  camera centres against GNSS: {b.get('rmse_xy_m', np.nan):.2f} -> {a.get('rmse_xy_m', np.nan):.2f} m "
-              f"horizontal, {b.get('rmse_z_m', np.nan):.2f} -> {a.get('rmse_z_m', np.nan):.2f} m vertical")
-        print(f"  camera file      {out / 'camera.json'}   (use: zedmap run IMAGES -o OUT --camera "
-              f"{out / 'camera.json'})")
-        print(f"  details          {out / 'calibration.json'}")
+        print_calibration(doc, out)
     return 0
 
 

@@ -27,16 +27,29 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
             "  zedmap run flight/images -o out\n"
             "  zedmap run images -o out --gnss gnss.csv --camera camera.json --width 1024\n"
             "  zedmap run images -o out --stop-after clusters      # footprints and clusters only\n"
+            "  zedmap run images -o out --self-calibrate          # calibrate the camera first, then map\n"
             "  zedmap run images -o out -c my_config.toml --set matcher.name=sift\n"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_pipeline_args(p)
+    p.add_argument("--self-calibrate", action="store_true",
+                   help="first calibrate the camera from this flight (as 'zedmap calibrate', into OUT/calibration/), "
+                   "then map with it: about 1.6 x the time; for a drone without a camera file yet")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace, progress: Progress) -> int:
     registry = load_registry()
+    if args.self_calibrate:
+        from .calibrate import DEFAULT_INTRINSICS, calibrate_flight, print_calibration
+
+        calib = Path(args.output) / "calibration"
+        refine = tuple(DEFAULT_INTRINSICS.split(","))
+        camera, doc = calibrate_flight(args, registry, calib, refine, progress)
+        if not args.quiet:
+            print_calibration(doc, calib)
+        args.camera = str(camera)
     cfg = config_from_args(args, registry, source="folder")
     src_cfg = cfg.frame_source
     source = registry.create("frame_source", src_cfg.name, src_cfg.params, None)
