@@ -183,14 +183,8 @@ def main() -> int:
     s = solver.track_log[-1].scale[0]
     cam_m = dataclasses.replace(cam, width=int(round(cam.width * s)), height=int(round(cam.height * s)),
                                 fx=cam.fx * s, fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5, cy=(cam.cy + 0.5) * s - 0.5)
-    georef = solver.georef
-    priors, axis_priors = {}, {}
-    for f in poses0:
-        if frames[f].position is not None:
-            priors[f] = (georef.inverse_apply(frames[f].position[None])[0],
-                         np.array([params.gnss_sigma_xy] * 2 + [params.gnss_sigma_z]) / georef.s)
-        a, sa = prior_axis(frames[f], params.gimbal_sigma_deg, params.nadir_sigma_deg)
-        axis_priors[f] = (georef.R.T @ a, sa)
+    solver.params = params  # the --nadir-sigma override
+    priors, axis_priors = solver._global_priors(frames, solver.track_log)
 
     ref = tree = None
     if args.reference is not None:

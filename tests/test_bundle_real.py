@@ -64,7 +64,6 @@ def test_global_adjustment_diagnosis_on_brighton(tmp_path: Path) -> None:
     from scipy.spatial import cKDTree
 
     from zedmap_gis.bundle.final import merge_tracks
-    from zedmap_gis.bundle.window import prior_axis
     from zedmap_gis.stages import BAProblem
 
     root = Path(__file__).resolve().parents[1]
@@ -86,16 +85,11 @@ def test_global_adjustment_diagnosis_on_brighton(tmp_path: Path) -> None:
     assert len(set(zip(of.tolist(), ouv[:, 0].tolist(), ouv[:, 1].tolist()))) == len(of)  # each pixel once
     assert set(poses) == {f for w in summary.windows for f in w.poses}
 
-    frames, params, cam, georef = runner.frames, solver.params, solver._camera, solver.georef
+    frames, params, cam = runner.frames, solver.params, solver._camera
     s = solver.track_log[-1].scale[0]
     cam_m = dataclasses.replace(cam, width=round(cam.width * s), height=round(cam.height * s), fx=cam.fx * s,
                                 fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5, cy=(cam.cy + 0.5) * s - 0.5)
-    priors = {f: (georef.inverse_apply(frames[f].position[None])[0],
-                  np.array([params.gnss_sigma_xy] * 2 + [params.gnss_sigma_z]) / georef.s) for f in poses}
-    axes = {}
-    for f in poses:
-        a, sa = prior_axis(frames[f], params.gimbal_sigma_deg, params.nadir_sigma_deg)
-        axes[f] = (georef.R.T @ a, sa)
+    priors, axes = solver._global_priors(frames, solver.track_log)  # GNSS at full weight, attitude
     problem = BAProblem(camera=cam_m, poses=dict(poses), fixed=set(), priors=priors, points=pts.copy(),
                         obs_frame=of, obs_point=op, obs_uv=(ouv + 0.5) * s - 0.5, huber_px=params.huber_px,
                         refine_intrinsics=("k1", "k2"), axis_priors=axes)

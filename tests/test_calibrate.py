@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from zedmap_gis.frames.intrinsics import read_camera_file, write_camera_file
+from zedmap_gis.model import CameraModel
 from zedmap_gis.simulate import SimParams, simulate
 
 
@@ -22,12 +23,18 @@ def offset_flight(tmp_path_factory: pytest.TempPathFactory):
     return simulate(out, params)
 
 
+def _exif_like_guess(truth: CameraModel, path: Path) -> CameraModel:
+    """What an EXIF guess gives, written to ``path``: the right focal length, the principal
+    point at the centre, no distortion."""
+    guess = CameraModel(truth.width, truth.height, truth.fx, truth.fy, (truth.width - 1) / 2,
+                        (truth.height - 1) / 2, 0.0, 0.0, 0.0, 0.0, 0.0)
+    write_camera_file(path, guess)
+    return guess
+
+
 def test_calibrate_recovers_the_principal_point_and_distortion(offset_flight, tmp_path: Path) -> None:
     truth = read_camera_file(offset_flight.camera_json)
-    # What an EXIF guess gives: the right focal length, the principal point at the centre, no distortion.
-    guess = truth.__class__(truth.width, truth.height, truth.fx, truth.fy, (truth.width - 1) / 2,
-                            (truth.height - 1) / 2, 0.0, 0.0, 0.0, 0.0, 0.0)
-    write_camera_file(tmp_path / "guess.json", guess)
+    guess = _exif_like_guess(truth, tmp_path / "guess.json")
     out = tmp_path / "calib"
     proc = subprocess.run(
         [sys.executable, "-m", "zedmap_gis.cli", "calibrate", str(offset_flight.images_dir), "-o", str(out),
@@ -90,9 +97,7 @@ def test_run_self_calibrate_maps_with_the_calibrated_camera(offset_flight, tmp_p
     """``zedmap run --self-calibrate``: the calibration goes to OUT/calibration/, and the map
     is made with it (the final cameras carry its principal point)."""
     truth = read_camera_file(offset_flight.camera_json)
-    guess = truth.__class__(truth.width, truth.height, truth.fx, truth.fy, (truth.width - 1) / 2,
-                            (truth.height - 1) / 2, 0.0, 0.0, 0.0, 0.0, 0.0)
-    write_camera_file(tmp_path / "guess.json", guess)
+    _exif_like_guess(truth, tmp_path / "guess.json")
     out = tmp_path / "out"
     proc = subprocess.run(
         [sys.executable, "-m", "zedmap_gis.cli", "run", str(offset_flight.images_dir), "-o", str(out),

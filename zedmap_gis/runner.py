@@ -708,24 +708,23 @@ class Runner:
             return
         t = time.monotonic()
         by_cluster = {w.cluster: w for w in self.windows}
-        records = sorted(self._depth_records, key=lambda r: (r["cluster"], r["frame"]))
-        for rec in records:
-            w = by_cluster.get(rec["cluster"])
-            pose = None if w is None or w.fallback else w.poses.get(rec["frame"], w.localized.get(rec["frame"]))
-            if pose is None:
-                continue
-            depth = load_depth(Path(rec["path"]))
-            # The map's pixels keep their depths; their rays follow the refined camera and pose
-            # (a principal point that moves by tens of pixels turns the rays by a degree).
-            depth.pose = pose
-            depth.camera = with_intrinsics(depth.camera, result.camera)
-            save_depth(Path(rec["path"]), depth)
+        fuser = None
         if self.stop_after == "all":
             sc = self.config.fuser
             self.stages["fuser"] = None  # the old volume goes before the new one is built
             self.stages["fuser"] = fuser = self.registry.create("fuser", sc.name, sc.params, self.context)
-            for rec in records:
-                fuser.integrate(load_depth(Path(rec["path"])))
+        for rec in sorted(self._depth_records, key=lambda r: (r["cluster"], r["frame"])):
+            w = by_cluster.get(rec["cluster"])
+            pose = None if w is None or w.fallback else w.poses.get(rec["frame"], w.localized.get(rec["frame"]))
+            depth = load_depth(Path(rec["path"]))
+            if pose is not None:
+                # The map's pixels keep their depths; their rays follow the refined camera and pose
+                # (a principal point that moves by tens of pixels turns the rays by a degree).
+                depth.pose = pose
+                depth.camera = with_intrinsics(depth.camera, result.camera)
+                save_depth(Path(rec["path"]), depth)
+            if fuser is not None:
+                fuser.integrate(depth)
         self.timer.add("refusion", time.monotonic() - t)
         self._final_stats["refusion_seconds"] = round(time.monotonic() - t, 3)
 

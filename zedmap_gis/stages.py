@@ -76,6 +76,11 @@ class MatcherParams:
     grid: int = 8
 
 
+# Camera parameters a bundle adjustment may estimate (BAProblem.refine_intrinsics): the focal
+# length (one scale for fx and fy), the principal point and the Brown distortion coefficients.
+INTRINSIC_NAMES = ("f", "k1", "k2", "cx", "cy", "p1", "p2", "k3")
+
+
 @dataclass
 class BundleParams:
     """Window bundle adjustment.
@@ -145,7 +150,7 @@ class BundleParams:
         if self.refine_intrinsics not in ("auto", "none", "radial", "focal+radial"):
             raise ValueError("refine_intrinsics must be auto, none, radial or focal+radial")
         bad = [n for n in self.final_intrinsics.replace(" ", "").split(",")
-               if n and n not in ("f", "k1", "k2", "k3", "cx", "cy", "p1", "p2")]
+               if n and n not in INTRINSIC_NAMES]
         if bad:
             raise ValueError(f"final_intrinsics: unknown intrinsics {bad}; choose from k1, k2, k3, cx, cy, p1, p2")
         if self.final_max_frames < 3:
@@ -344,7 +349,7 @@ class BAProblem:
     (M, 2) observed pixels at the matching resolution, with ``camera`` the
     intrinsics at that resolution (distortion applied by the solver).
     ``refine_intrinsics`` lists camera parameters to estimate
-    (subset of ``"f"``, ``"k1"``, ``"k2"``) shared by all frames.
+    (a subset of :data:`INTRINSIC_NAMES`) shared by all frames.
     ``fixed_points`` (N,) bool marks points held constant (structure anchors
     carried over from the previous window). ``axis_priors`` maps a frame to
     (expected optical axis in the world frame (3,), sigma in radians): a

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from zedmap_gis.stages import INTRINSIC_NAMES
+
 
 @dataclass
 class Intrinsics:
@@ -27,9 +29,6 @@ class Intrinsics:
     p1: float = 0.0
     p2: float = 0.0
     k3: float = 0.0
-
-
-INTRINSIC_NAMES = ("f", "k1", "k2", "cx", "cy", "p1", "p2", "k3")
 
 
 def project(

@@ -215,10 +215,7 @@ def moved_with(pose: Pose, ref_old: Pose, ref_new: Pose) -> Pose:
 
 def with_intrinsics(camera: CameraModel, refined: CameraModel) -> CameraModel:
     """``camera`` (any resolution) with the focal length, principal point and distortion
-    of ``refined`` (any resolution of the same sensor): pixels scale with the width,
-    in OpenCV's pixel-centre convention; distortion coefficients are unitless."""
-    s = camera.width / refined.width
-    return dataclasses.replace(
-        camera, fx=refined.fx * s, fy=refined.fy * s, cx=(refined.cx + 0.5) * s - 0.5,
-        cy=(refined.cy + 0.5) * s - 0.5, k1=refined.k1, k2=refined.k2, k3=refined.k3, p1=refined.p1, p2=refined.p2,
-    )
+    of ``refined`` (any resolution of the same sensor), resized by
+    :meth:`CameraModel.scaled_to_width`; ``camera`` keeps its size and provenance."""
+    return dataclasses.replace(refined.scaled_to_width(camera.width), width=camera.width, height=camera.height,
+                               source=camera.source, guessed=camera.guessed)

@@ -824,7 +824,7 @@ class WindowSolver:
         """Self-calibration of the camera from every window's tie-points (``zedmap calibrate``).
 
         One adjustment of the whole flight with the intrinsics ``refine`` shared
-        by it (see :data:`zedmap_plugins.bundle.projection.INTRINSIC_NAMES`) and a
+        by it (see :data:`zedmap_gis.stages.INTRINSIC_NAMES`) and a
         free gauge: the GNSS priors (at least three) and attitude priors hold
         it, so no frame keeps the principal point the windows assumed. Its poses
         are not used (the gauge may wander along the block's weak directions,

@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 
-from ..bundle.final import with_intrinsics
 from ..errors import ZedmapError
 from ..frames.intrinsics import write_camera_file
 from ..georef import GeorefObservation, estimate_similarity
@@ -30,10 +29,10 @@ from ..io.atomic import write_json_atomic
 from ..plugins import load_registry
 from ..progress import Progress
 from ..runner import Runner
+from ..stages import INTRINSIC_NAMES as ALLOWED
 from ._pipeline_args import add_pipeline_args, config_from_args
 
 DEFAULT_INTRINSICS = "cx,cy,k1,k2,k3,p1,p2"
-ALLOWED = ("f", "cx", "cy", "k1", "k2", "k3", "p1", "p2")
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -97,8 +96,7 @@ def calibrate_flight(
     result = solver.calibrate(runner.frames, refine)
     if result is None:
         raise ZedmapError("the calibration did not converge below the windows' reprojection error", args.images)
-    frames = list(runner.frames.values())
-    cam = with_intrinsics(dataclass_camera(before_cam, frames[0].width, frames[0].height), result.camera)
+    cam = result.camera  # full resolution, as the solver's camera
     tmp = out / "camera.json.tmp"
     write_camera_file(tmp, cam)
     tmp.replace(out / "camera.json")
@@ -144,10 +142,3 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     if not args.quiet:
         print_calibration(doc, out)
     return 0
-
-
-def dataclass_camera(camera: Any, width: int, height: int) -> Any:
-    """``camera`` at the frames' full resolution (the solver's camera already is)."""
-    if camera.width == width and camera.height == height:
-        return camera
-    return camera.scaled_to_width(width)
