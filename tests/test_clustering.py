@@ -232,3 +232,39 @@ def test_after_a_pause_the_heading_comes_from_the_new_track() -> None:
     assert first.area == pytest.approx(second.area, rel=1e-9)
     shifted = np.asarray(second.exterior.coords) - [16.0, 0.0]
     assert np.abs(np.asarray(first.exterior.coords) - shifted).max() < 1e-6
+
+
+def test_live_windows_emit_every_frame_on_arrival() -> None:
+    # max_frames = 1 (zedmap --live): a first pair, then one cluster per frame, emitted by
+    # the frame itself (hold_for_tail is ignored: a held window would wait for frames).
+    frames = serpentine(strips=2)
+    cl = Clusterer(height_of=lambda f: 100.0, max_frames=1, hold_for_tail=True)
+    out, emitted_at = [], {}
+    for f in frames:
+        for c in cl.push(f):
+            emitted_at[c.id] = f.index
+            out.append(c)
+    assert cl.flush() == []  # nothing left open at the end
+    assert out[0].frames == [0, 1] and out[0].window == [0, 1] and out[0].middle == 1
+    assert [c.frames for c in out[1:]] == [[i] for i in range(2, len(frames))]
+    assert all(emitted_at[c.id] == c.frames[-1] for c in out)
+    assert all(c.window == c.frames and c.middle == c.frames[0] for c in out[1:])
+    assert [c.id for c in out] == list(range(len(out)))
+    # After a pause the stream goes on with single frames (the earlier windows anchor them).
+    assert cl.pause() == []
+    late = cl.push(_frame(99, 0.0, 0.0, yaw=0.0))
+    assert [c.frames for c in late] == [[99]]
+
+
+def test_live_windows_without_gnss_and_a_cap_of_two() -> None:
+    cl = Clusterer(height_of=lambda f: None, mode="triples", max_frames=1)
+    out = []
+    for i in range(5):
+        out += cl.push(Frame(path=Path(f"{i}.jpg"), name=f"{i}.jpg", width=10, height=10, camera=CAM, index=i))
+    assert [c.frames for c in out] == [[0, 1], [2], [3], [4]]
+    pairs = Clusterer(height_of=lambda f: 100.0, max_frames=2)
+    got = []
+    for f in serpentine(strips=1, per_strip=7):
+        got += pairs.push(f)
+    got += pairs.flush()
+    assert [c.frames for c in got] == [[0, 1], [2, 3], [4, 5], [6]]

@@ -66,6 +66,7 @@ def test_yaml_file(registry, tmp_path: Path) -> None:
         ("[matcher]\nname = 'surf'\n", r"no matcher named 'surf' is installed \(installed: .*orb"),
         ("[clustering]\nmin_overlap = 1.5\n", "between 0 and 1"),
         ("[clustering]\nmode = 'random'\n", "auto, overlap or triples"),
+        ("[clustering]\nmax_frames = 0\n", "max_frames must be at least 1"),
         ("[input]\nuse_gnss = 'maybe'\n", "expected true or false"),
         ("[bundle_adjuster]\nanchor_frames = 9\n", "anchor_frames must be 0 to 5"),
         ("[bundle_adjuster]\nrefine_intrinsics = 'all'\n", "refine_intrinsics must be"),

@@ -125,3 +125,32 @@ def test_seen_completeness_bounds(sim_flight) -> None:
     assert seen_completeness(empty, sim_flight, names)["completeness_of_seen"] == 0.0
     more = seen_completeness(truth, sim_flight, sim_flight.frame_names[:6])
     assert more["seen_cells"] > full["seen_cells"]
+
+
+def test_a_short_window_takes_its_nearest_pose_anchors_as_stereo_partners(tmp_path) -> None:
+    # A live window (one frame, zedmap --live) or a two-frame one: the middle frame's
+    # stereo partners are made up to two by the pose anchors nearest in the stream,
+    # not by every anchor (four by default), which would double the matching time.
+    import cv2
+
+    from zedmap_gis.depth import build_request
+    from zedmap_gis.model import Anchors, CameraModel, Frame
+
+    cam = CameraModel(64, 48, 60.0, 60.0, 31.5, 23.5)
+    frames = {}
+    for i in range(16, 22):
+        path = tmp_path / f"f{i}.png"
+        cv2.imwrite(str(path), np.full((48, 64, 3), 10 * i % 255, np.uint8))
+        frames[i] = Frame(path=path, name=path.name, width=64, height=48, camera=cam, index=i)
+    pose = Pose(np.eye(3), np.zeros(3))
+    empty = Anchors(21, np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 3)))
+
+    def partners(window: list[int], fixed: list[int]) -> list[int]:
+        cluster = Cluster(id=3, frames=window, window=window, middle=window[len(window) // 2])
+        result = WindowResult(cluster=3, poses={f: pose for f in window + fixed}, stats=BAStats("t", True),
+                              points=np.zeros((0, 3)), fixed=fixed, anchors=empty, camera=cam)
+        return [v.frame for v in build_request(cluster, result, frames, width=64).neighbours]
+
+    assert partners([21], [16, 17, 19, 20]) == [20, 19]
+    assert partners([20, 21], [16, 17, 18, 19]) == [20, 19]
+    assert partners([18, 19, 20], [16, 17]) == [18, 20]  # a full window: its own neighbours

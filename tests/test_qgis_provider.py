@@ -110,9 +110,11 @@ def test_watch_command_matches_the_cli_parser() -> None:
     assert (args.command, str(args.images), str(args.output)) == ("watch", "incoming", "live")
     assert (args.gnss, args.camera, args.matcher, args.depth, args.width, args.crs) == (
         "g.csv", "c.json", "sift", "stereo", 512, "EPSG:25833")
-    assert (args.idle_timeout, args.pause_intervals) == (90.0, 2.5)
+    assert (args.idle_timeout, args.pause_intervals, args.live) == (90.0, 2.5, False)
     bare = commands.watch_command("zedmap", "i", "o")
     assert bare == ["zedmap", "watch", "i", "-o", "o", "--progress", "json"]
+    live = build_parser().parse_args(commands.watch_command(ZEDMAP, "i", "o", live_windows=True)[1:])
+    assert live.live is True
 
 
 def test_calibrate_command_matches_the_cli_parser() -> None:
@@ -618,20 +620,24 @@ def test_qgis_reconstruct_produces_valid_rasters(qgis_env: dict, recon: dict) ->
 @qgis
 def test_qgis_live_mapping_of_a_folder(qgis_env: dict, sim: dict, tmp_path: Path) -> None:
     """"Live mapping" watches the folder, maps every frame in it, ends after the idle timeout
-    and writes the same kind of products as "Reconstruct"."""
+    and writes the same kind of products as "Reconstruct". With "Map every image as it
+    arrives" (live windows) each frame after the first pair is a window of its own."""
     r = sim["results"]
     out = tmp_path / "live"
     res = qgis_json(qgis_run(qgis_env, "zedmap:live", IMAGES=r["IMAGES"], GNSS=r["GNSS_CSV"], CAMERA=r["CAMERA"],
-                             WIDTH=512, CRS=OUTPUT_CRS, IDLE_TIMEOUT=4, PAUSE_INTERVALS=3, OUTPUT_FOLDER=out))
+                             WIDTH=512, CRS=OUTPUT_CRS, IDLE_TIMEOUT=4, PAUSE_INTERVALS=3, LIVE_WINDOWS=True,
+                             OUTPUT_FOLDER=out))
     results = res["results"]
     dsm, ortho = open_rasters(qgis_env, results["DSM"], results["ORTHO"])
     assert dsm["valid"] and ortho["valid"] and dsm["crs"] == OUTPUT_CRS
     assert Path(results["POINTS"]).is_file() and Path(results["REPORT"]).is_file()
     summary = json.loads((out / "run_summary.json").read_text())
     assert summary["frames_used"] == len(list(Path(r["IMAGES"]).glob("*.JPG"))) == 8
+    assert [c["frames"] for c in summary["clusters"]] == [[0, 1]] + [[i] for i in range(2, 8)]
+    assert len(summary["depth_maps"]) == 7
     info = res["log"]["info"]
     cmd = next(line for line in info if line.startswith(ZEDMAP + " watch "))
-    for part in ("--idle-timeout 4", "--pause-intervals 3", f"--crs {OUTPUT_CRS}", "--width 512"):
+    for part in ("--idle-timeout 4", "--pause-intervals 3", f"--crs {OUTPUT_CRS}", "--width 512", "--live"):
         assert part in cmd
     assert any("preview_dsm.tif" in line for line in info)
 

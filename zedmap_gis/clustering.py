@@ -114,7 +114,9 @@ class Clusterer:
     learned from bundle adjustment; 0 assumes the image top faces forward).
     ``hold_for_tail`` (default) holds an overlap closure until the next cluster
     has three frames, so that a strip's short tail can join it; without it,
-    every cluster is emitted as it closes.
+    every cluster is emitted as it closes. ``max_frames`` caps a cluster's
+    length; below 3 the clusters are *live windows* (never held): with 1,
+    every frame after a first pair is emitted as its own cluster on arrival.
     """
 
     def __init__(
@@ -129,7 +131,7 @@ class Clusterer:
         self.height_of = height_of
         self.min_overlap = min_overlap
         self.mode = mode
-        self.max_frames = max(3, max_frames)
+        self.max_frames = max(1, max_frames)
         self.max_turn_deg = max_turn_deg
         self.hold_for_tail = hold_for_tail
         self._cluster_dir: np.ndarray | None = None
@@ -233,7 +235,7 @@ class Clusterer:
         if cluster is None:
             return out
         if cluster.reason in ("overlap", "max_frames"):
-            if not self.hold_for_tail:
+            if not self.hold_for_tail or self.max_frames < 3:
                 return [self._emit(cluster)]
             if self._held is not None:
                 out.append(self._emit(self._held))
@@ -288,8 +290,8 @@ class Clusterer:
         if not self._use_overlap(frame):
             self._open.append(frame)
             self._prev = frame
-            if len(self._open) == 3:
-                out.extend(self._closed(self._close("triple")))
+            if len(self._open) >= min(3, self._cap()):
+                out.extend(self._closed(self._close("triple" if len(self._open) == 3 else "max_frames")))
             return out
 
         fp = self.frame_footprint(frame, self._prev)
@@ -316,7 +318,7 @@ class Clusterer:
             self._open = [frame]
             self._first_fp = fp
             self._overlaps[frame.index] = 1.0
-            return out
+            return self._at_cap(out)
         if fp is None or self._first_fp is None:
             ov = None  # unknown: keep growing until the length cap
         else:
@@ -328,10 +330,19 @@ class Clusterer:
             self._open = [frame]
             self._first_fp = fp
             self._overlaps[frame.index] = 1.0
-            return out
+            return self._at_cap(out)
         self._open.append(frame)
         out.extend(self._release_held())
-        if len(self._open) >= self.max_frames:
+        return self._at_cap(out)
+
+    def _cap(self) -> int:
+        """The length at which the open cluster closes. With live windows of one frame
+        (``max_frames = 1``) the first cluster still takes two: a window of one
+        frame needs the pose anchors of an earlier one."""
+        return self.max_frames if self._next_id > 0 else max(2, self.max_frames)
+
+    def _at_cap(self, out: list[Cluster]) -> list[Cluster]:
+        if len(self._open) >= self._cap():
             out.extend(self._closed(self._close("max_frames")))
         return out
 

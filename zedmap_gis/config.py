@@ -83,12 +83,18 @@ class ClusteringConfig:
     ``min_overlap`` the footprint overlap with the cluster's first frame below
     which a cluster closes; ``mode`` ``"auto"`` (overlap with GNSS, fixed
     triples without), ``"overlap"`` or ``"triples"``; ``max_frames`` a hard
-    cap on cluster length; ``hold_for_tail``: a cluster closed on overlap
+    cap on cluster length. ``max_frames = 1`` gives *live windows* (``--live``):
+    after a first cluster of two frames, every frame is a cluster of its own,
+    bundle-adjusted with the previous windows' last frames fixed (its pose
+    anchors, which also serve as its stereo partners) and mapped as soon as it
+    arrives: latency about one frame's processing instead of a whole strip's,
+    a depth map per frame (the paper's clustering fuses one per cluster).
+    ``hold_for_tail``: a cluster closed on overlap
     waits until the next one has three frames, so that a strip's short tail
     (one or two frames before a turn or the end) joins it instead of making a
     window of its own (false: emitted at once, two frame intervals sooner in
     ``zedmap watch``; a short tail is then adjusted and mapped against the
-    previous window's anchors).
+    previous window's anchors; no holding with ``max_frames`` below 3).
     """
 
     min_overlap: float = 0.10
@@ -340,6 +346,8 @@ def resolve_config(
         raise ConfigError(f"clustering.mode must be auto, overlap or triples, not {clu.mode!r}")
     if not 0.0 < clu.min_overlap < 1.0:
         raise ConfigError("clustering.min_overlap must be between 0 and 1")
+    if clu.max_frames < 1:
+        raise ConfigError(f"clustering.max_frames must be at least 1, not {clu.max_frames}")
     prod = build_dataclass(ProductsConfig, raw.get("products", {}), "products")
     if stop_after == "all":
         for w in prod.writers:

@@ -98,8 +98,9 @@ def build_request(
     """The depth request of one frame of a cluster at ``width`` px: the frame (the middle by
     default), its stereo neighbours and its anchors.
 
-    The middle frame's neighbours are its BA neighbours (the pose anchors when
-    the window has fewer than two); another frame's are given by :func:`_partners`.
+    The middle frame's neighbours are its BA neighbours (made up to two by the
+    pose anchors nearest in the stream when the window has fewer); another
+    frame's are given by :func:`_partners`.
     """
     ref_id = cluster.middle if reference is None else reference
     camera = result.camera or frames[ref_id].camera
@@ -115,8 +116,10 @@ def build_request(
     ref = make_view(frames[ref_id], camera, pose_of(ref_id), width)
     if ref_id == cluster.middle:
         others = [f for f in cluster.window if f != cluster.middle and f in result.poses]
-        if len(others) < 2:
-            others += [f for f in result.fixed if f in result.poses and f not in others]
+        if len(others) < 2:  # a short window: its nearest pose anchors make up the pair count
+            fixed = sorted((f for f in result.fixed if f in result.poses and f not in others),
+                           key=lambda f: abs(f - ref_id))
+            others += fixed[: 2 - len(others)]
     else:
         others = _partners(ref_id, cluster, result)
     neighbours = [make_view(frames[f], camera, pose_of(f), width) for f in others]

@@ -53,16 +53,20 @@ def watch_command(
     *,
     idle_timeout: float | None = None,
     pause_intervals: float | None = None,
+    live_windows: bool = False,
     **options: Any,
 ) -> list[str]:
     """``zedmap watch FOLDER -o OUT --progress json [...]``: the ``options`` of :func:`run_command`,
-    plus ``--idle-timeout`` (seconds without a new frame before the products are written) and
-    ``--pause-intervals`` (frame intervals without one before the open cluster is mapped)."""
+    plus ``--idle-timeout`` (seconds without a new frame before the products are written),
+    ``--pause-intervals`` (frame intervals without one before the open cluster is mapped) and
+    ``--live`` (``live_windows``: every frame mapped in a window of its own as it arrives)."""
     extra = list(options.pop("extra", ()))
     if idle_timeout is not None:
         extra += ["--idle-timeout", number(idle_timeout)]
     if pause_intervals is not None:
         extra += ["--pause-intervals", number(pause_intervals)]
+    if live_windows:
+        extra.append("--live")
     return _pipeline_command(exe, "watch", folder, output, extra=extra, **options)
 
 

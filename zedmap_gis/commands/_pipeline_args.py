@@ -26,6 +26,7 @@ STAGE_FLAGS = (
     ("--match-min-width", "matcher", "min_width", int, "floor on the width of the image used for features (pixels)"),
     ("--dsm-cell", "products", "dsm_cell", float, "DSM cell size in metres (0 = about 2 x GSD)"),
     ("--min-overlap", "clustering", "min_overlap", float, "footprint overlap that closes a cluster"),
+    ("--max-frames", "clustering", "max_frames", int, "longest cluster in frames (1 = live windows, see --live)"),
     ("--crs", "input", "crs", str, "output CRS: auto (UTM zone of the first fix) or e.g. EPSG:32633"),
     ("--flight-height", "input", "flight_height", float, "height above ground in metres"),
     ("--gnss", "input", "gnss", str, "GNSS CSV (image, lat, lon, alt[, yaw]) overriding EXIF"),
@@ -47,6 +48,12 @@ def add_pipeline_args(p: argparse.ArgumentParser) -> None:
         g.add_argument(flag, type=typ, default=None, help=help_text)
     g.add_argument("--no-gnss", action="store_true", help="ignore GNSS (fixed triples, local frame)")
     g.add_argument(
+        "--live", action="store_true",
+        help="live windows for the lowest latency: every frame is bundle-adjusted against the frames "
+             "before it (held fixed) and mapped as soon as it arrives, instead of waiting for its "
+             "cluster to close (clustering.max_frames = 1; a depth map per frame, about twice the CPU time)",
+    )
+    g.add_argument(
         "--stop-after", choices=("clusters", "ba", "depth", "all"), default="all",
         help="end the pipeline after this stage (clusters: ingestion and clustering only)",
     )
@@ -63,6 +70,10 @@ def config_from_args(args: argparse.Namespace, registry: Registry, source: str) 
             over.setdefault(section, {})[key] = value
     if args.no_gnss:
         over.setdefault("input", {})["use_gnss"] = False
+    if getattr(args, "live", False):
+        clu = over.setdefault("clustering", {})
+        clu.setdefault("max_frames", 1)
+        clu.setdefault("hold_for_tail", False)
     over.setdefault("input", {})["images"] = str(Path(args.images).resolve())
     over.setdefault("frame_source", {}).setdefault("name", source)
     cfg = load_config(registry, args.config, over, stop_after=args.stop_after)

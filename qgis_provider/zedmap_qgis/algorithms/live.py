@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from qgis.core import QgsProcessingParameterNumber
+from qgis.core import QgsProcessingParameterBoolean, QgsProcessingParameterNumber
 
 from .. import cli, commands
 from .reconstruct import ReconstructAlgorithm
@@ -19,6 +19,7 @@ class LiveMappingAlgorithm(ReconstructAlgorithm):
 
     IDLE_TIMEOUT = "IDLE_TIMEOUT"
     PAUSE_INTERVALS = "PAUSE_INTERVALS"
+    LIVE_WINDOWS = "LIVE_WINDOWS"
 
     def name(self) -> str:
         return "live"
@@ -39,6 +40,10 @@ class LiveMappingAlgorithm(ReconstructAlgorithm):
             "When no image has come for the given number of frame intervals (at least 5 s), the frames "
             "so far are mapped at once and the previews rewritten (a landing, a hover, a battery "
             "change); images that come later go on in new clusters.</p>"
+            "<p><b>Map every image as it arrives</b> (<i>--live</i>): instead of waiting for a cluster "
+            "to close (a whole flight strip can be one cluster), each image is adjusted against the "
+            "images before it and mapped at once, within about one frame interval. It makes a depth map "
+            "per image, about twice the processing time of the paper's clusters.</p>"
             "<p>The run ends when no image has come for the idle timeout (0: only when canceled), and "
             "then writes the products: DSM, true ortho, point cloud and report, as <i>Reconstruct from "
             "UAV images</i> does. Cancel also ends it with the products of the images so far.</p>"
@@ -56,6 +61,9 @@ class LiveMappingAlgorithm(ReconstructAlgorithm):
             self.PAUSE_INTERVALS,
             self.tr("Map the frames so far after this many frame intervals without an image (0 = never)"),
             type=QgsProcessingParameterNumber.Double, defaultValue=3.0, minValue=0.0))
+        self.addParameter(QgsProcessingParameterBoolean(
+            self.LIVE_WINDOWS, self.tr("Map every image as it arrives (lowest latency, more processing)"),
+            defaultValue=False))
 
     def processAlgorithm(self, parameters: dict, context: Any, feedback: Any) -> dict:
         folder, out = self.folders(parameters, context)
@@ -64,6 +72,7 @@ class LiveMappingAlgorithm(ReconstructAlgorithm):
             cli.executable_for(feedback), folder, out,
             idle_timeout=self.parameterAsDouble(parameters, self.IDLE_TIMEOUT, context),
             pause_intervals=self.parameterAsDouble(parameters, self.PAUSE_INTERVALS, context),
+            live_windows=self.parameterAsBoolean(parameters, self.LIVE_WINDOWS, context),
             **options,
         )
         feedback.pushInfo(f"output CRS: {options['crs'] or 'automatic'}")

@@ -1,0 +1,81 @@
+"""Live windows (``zedmap run/watch --live``, ``clustering.max_frames = 1``) on the simulated flight.
+
+Every frame after a first pair is a cluster of its own: bundle-adjusted
+with the previous windows' last frames held fixed, then given a depth map
+against the two nearest of them and fused, as soon as it arrives. The
+cameras must stay as accurate as with the paper's clustering (no drift from
+solving one frame at a time), and the map must cover more of the flight.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from zedmap_gis.commands.demo import pose_accuracy
+from zedmap_gis.config import load_config
+from zedmap_gis.io.cog import read_raster
+from zedmap_gis.metrics import compare_dsm
+from zedmap_gis.plugins import load_registry
+from zedmap_gis.runner import Runner
+
+
+def _run(sim, out, clustering: dict):
+    reg = load_registry()
+    over = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv), "camera": str(sim.camera_json)},
+            "clustering": clustering}
+    runner = Runner(load_config(reg, None, over), reg, out)
+    return runner, runner.run(sorted(sim.images))
+
+
+@pytest.fixture(scope="module")
+def live_and_default(sim_flight, tmp_path_factory):
+    return {
+        "live": _run(sim_flight, tmp_path_factory.mktemp("live"), {"max_frames": 1, "hold_for_tail": False}),
+        "default": _run(sim_flight, tmp_path_factory.mktemp("default"), {}),
+    }
+
+
+def test_every_frame_is_adjusted_and_mapped_in_its_own_window(live_and_default, sim_flight) -> None:
+    runner, summary = live_and_default["live"]
+    n = len(sim_flight.images)
+    assert [c.frames for c in summary.clusters] == [[0, 1]] + [[i] for i in range(2, n)]
+    assert not any(w.fallback for w in summary.windows)
+    # Each single frame was solved against fixed pose anchors from the windows before it.
+    assert all(len(w.fixed) >= 2 for w in summary.windows[1:])
+    # One depth map per window, of its own frame, and every one of them fused.
+    records = [json.loads(line) for line in (runner.out_dir / "run_log.jsonl").read_text().splitlines()]
+    depth_frames = sorted(r["frame"] for r in records if r["event"] == "depth_done")
+    assert depth_frames == list(range(1, n))
+
+
+def test_live_cameras_are_as_accurate_and_the_map_covers_more(live_and_default, sim_flight) -> None:
+    truth = {name: pose.C for name, pose in sim_flight.poses.items()}
+    acc = {k: pose_accuracy(r, truth) for k, (r, _) in live_and_default.items()}
+    assert acc["live"]["frames"] == len(sim_flight.images)
+    # Measured: 1.02 cm live against 1.14 cm with the paper's clusters (after a similarity);
+    # the DSM has 14 % more cells, at the same NMAD against the truth (0.096 m against 0.095).
+    assert acc["live"]["relative_rmse_m"] < 0.03
+    assert acc["live"]["relative_rmse_m"] < 1.5 * acc["default"]["relative_rmse_m"] + 0.005
+    truth_dsm = read_raster(sim_flight.dsm)
+    res = {k: compare_dsm(read_raster(r.out_dir / "dsm.tif"), truth_dsm, align="xyz")
+           for k, (r, _) in live_and_default.items()}
+    cells = {k: v["n_compared"] for k, v in res.items()}
+    assert cells["live"] > 1.08 * cells["default"]
+    assert res["live"]["aligned"]["nmad"] < 0.15
+
+
+def test_live_flag_sets_single_frame_clusters(tmp_path, sim_flight) -> None:
+    out = tmp_path / "clusters_only"
+    cmd = [sys.executable, "-m", "zedmap_gis.cli", "run", str(sim_flight.images_dir), "-o", str(out),
+           "--gnss", str(sim_flight.gnss_csv), "--camera", str(sim_flight.camera_json),
+           "--live", "--stop-after", "clusters", "--progress", "none", "-q"]
+    subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
+    used = json.loads((out / "used_config.json").read_text())
+    assert used["clustering"]["max_frames"] == 1 and used["clustering"]["hold_for_tail"] is False
+    footprints = json.loads((out / "clusters.geojson").read_text())["features"]
+    cluster_of = [f["properties"]["cluster"] for f in sorted(footprints, key=lambda f: f["properties"]["index"])]
+    assert cluster_of == [0, *range(len(sim_flight.images) - 1)]
