@@ -38,9 +38,7 @@ def _with_update(K: Intrinsics, names: tuple[str, ...], values: np.ndarray) -> I
     for n, v in zip(names, values):
         if n == "f":
             out.fx, out.fy = K.fx * (1.0 + v), K.fy * (1.0 + v)
-        elif n == "k1":
-            out.k1 = K.k1 + v
-        elif n in ("k2", "k3", "p1", "p2", "cx", "cy"):
+        else:  # principal point and distortion: additive
             setattr(out, n, getattr(K, n) + v)
     return out
 
@@ -254,8 +252,7 @@ def solve_schur_lm(problem: BAProblem) -> BASolution:
     if nk:
         import dataclasses
 
-        cam = dataclasses.replace(cam, fx=state.K.fx, fy=state.K.fy, cx=state.K.cx, cy=state.K.cy, k1=state.K.k1,
-                                  k2=state.K.k2, k3=state.K.k3, p1=state.K.p1, p2=state.K.p2)
+        cam = dataclasses.replace(cam, **vars(state.K))
     poses = {f: Pose(R=state.R[fidx[f]], C=state.C[fidx[f]]) for f in frames}
     return BASolution(
         poses=poses,

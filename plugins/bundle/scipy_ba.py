@@ -162,8 +162,7 @@ def solve_trf(problem: BAProblem) -> BASolution:
     r_final = uv - uv_obs
     cam = problem.camera
     if nk:
-        cam = dataclasses.replace(cam, fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, k1=K.k1, k2=K.k2, k3=K.k3,
-                                  p1=K.p1, p2=K.p2)
+        cam = dataclasses.replace(cam, **vars(K))
     return BASolution(
         poses={f: Pose(R=R[fidx[f]], C=C[fidx[f]]) for f in frames},
         points=X,

@@ -70,7 +70,7 @@ def config_from_args(args: argparse.Namespace, registry: Registry, source: str) 
             over.setdefault(section, {})[key] = value
     if args.no_gnss:
         over.setdefault("input", {})["use_gnss"] = False
-    if getattr(args, "live", False):
+    if args.live:
         clu = over.setdefault("clustering", {})
         clu.setdefault("max_frames", 1)
         clu.setdefault("hold_for_tail", False)

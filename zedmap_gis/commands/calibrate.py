@@ -25,7 +25,7 @@ import numpy as np
 from ..errors import ZedmapError
 from ..frames.intrinsics import write_camera_file
 from ..georef import GeorefObservation, estimate_similarity
-from ..io.atomic import write_json_atomic
+from ..io.atomic import atomic_path, write_json_atomic
 from ..plugins import load_registry
 from ..progress import Progress
 from ..runner import Runner
@@ -97,9 +97,8 @@ def calibrate_flight(
     if result is None:
         raise ZedmapError("the calibration did not converge below the windows' reprojection error", args.images)
     cam = result.camera  # full resolution, as the solver's camera
-    tmp = out / "camera.json.tmp"
-    write_camera_file(tmp, cam)
-    tmp.replace(out / "camera.json")
+    with atomic_path(out / "camera.json") as tmp:
+        write_camera_file(tmp, cam)
     window_poses = {f: p for w in windows for f, p in w.poses.items()}
     doc = {
         "format": "zedmap-calibration",
