@@ -145,12 +145,20 @@ def test_a_short_window_takes_its_nearest_pose_anchors_as_stereo_partners(tmp_pa
     pose = Pose(np.eye(3), np.zeros(3))
     empty = Anchors(21, np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 3)))
 
-    def partners(window: list[int], fixed: list[int]) -> list[int]:
+    def request(window: list[int], fixed: list[int]):
         cluster = Cluster(id=3, frames=window, window=window, middle=window[len(window) // 2])
         result = WindowResult(cluster=3, poses={f: pose for f in window + fixed}, stats=BAStats("t", True),
                               points=np.zeros((0, 3)), fixed=fixed, anchors=empty, camera=cam)
-        return [v.frame for v in build_request(cluster, result, frames, width=64).neighbours]
+        return build_request(cluster, result, frames, width=64)
+
+    def partners(window: list[int], fixed: list[int]) -> list[int]:
+        return [v.frame for v in request(window, fixed).neighbours]
 
     assert partners([21], [16, 17, 19, 20]) == [20, 19]
     assert partners([20, 21], [16, 17, 18, 19]) == [20, 19]
     assert partners([18, 19, 20], [16, 17]) == [18, 20]  # a full window: its own neighbours
+    # Partners that all lie behind the frame: what only one of them sees needs a second
+    # opinion (DepthRequest.min_views); a full window's middle has one on either side.
+    assert request([21], [16, 17, 19, 20]).min_views == 2
+    assert request([20, 21], [16, 17, 18, 19]).min_views == 2
+    assert request([18, 19, 20], [16, 17]).min_views == 1

@@ -317,3 +317,46 @@ def test_cpu_only_backend_never_looks_for_a_gpu(monkeypatch: pytest.MonkeyPatch)
     assert depth_device("cpu", ("cpu", "cuda")) == "cpu"
     with pytest.raises(AssertionError, match=r"torch\.cuda"):
         depth_device("auto", ("cpu", "cuda"))
+
+
+def test_anchor_confirmed_needs_an_agreeing_anchor_nearby() -> None:
+    from zedmap_plugins.depth.stereo.anchors import CleanAnchors
+    from zedmap_plugins.depth.stereo.merge import anchor_confirmed
+
+    depth = np.full((100, 200), 100.0, np.float32)
+    depth[:, 100:] = 130.0  # a second surface on the right half
+    uv = np.array([[40.0, 50.0], [150.0, 50.0]])
+    anchors = CleanAnchors(uv=uv, depth=np.array([100.5, 100.0]), sigma=np.array([0.1, 0.1]),
+                           rays=np.zeros((2, 3)), n_input=2, n_outside=0, n_isolated=0)
+    ok = anchor_confirmed(depth, np.ones(depth.shape, bool), anchors, rel_tol=0.02, radius=24.0)
+    assert ok[50, 40] and ok[50, 60] and ok[30, 30]  # within 24 px of the agreeing anchor
+    assert not ok[50, 90] and not ok[5, 5]  # farther than 24 px from it
+    assert not ok[50, 150] and not ok[50, 120]  # the anchor there disagrees (130 against 100 m)
+    masked = anchor_confirmed(depth, np.zeros(depth.shape, bool), anchors)
+    assert not masked.any()
+
+
+def test_partners_behind_the_frame_keep_only_confirmed_depths(
+    flight: SimFlight, backend: StereoDepth, params: StereoParams,
+) -> None:
+    # A live window: both partners precede the frame (min_views 2). What only one pair
+    # sees is dropped unless an anchor confirms it, and it is not filled either.
+    names = flight.names
+    for i in (2, 4):
+        req = make_request(flight, names[i], [names[i - 1], names[i - 2]], WIDTH, seed=i)
+        one = backend.predict(req)
+        two = backend.predict(dataclasses.replace(req, min_views=2))
+        assert one.info["min_views"] == 1 and "unconfirmed_dropped" not in one.info["merge"]
+        assert two.info["min_views"] == 2 and two.info["merge"]["unconfirmed_dropped"] > 0.01
+        stereo1 = one.confidence > params.fill_confidence
+        stereo2 = two.confidence > params.fill_confidence
+        assert (stereo2 & ~stereo1).sum() <= 0.01 * stereo2.sum()
+        dropped = stereo1 & ~stereo2
+        assert dropped.mean() > 0.01
+        assert not (np.isfinite(two.depth) & dropped).any()  # not filled
+        truth = _truth(flight, names[i], two.depth.shape)
+        with np.errstate(invalid="ignore"):
+            wrong = np.abs(one.depth - truth) / truth > 0.05
+        # What is dropped is wrong more often than what is kept (measured 2-6 % against 1 %).
+        assert wrong[dropped].mean() > 1.5 * wrong[stereo2].mean(), (i, wrong[dropped].mean(), wrong[stereo2].mean())
+        assert depth_errors(two, truth)["median_rel_textured"] <= 0.01

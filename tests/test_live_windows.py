@@ -12,7 +12,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from zedmap_gis.commands.demo import pose_accuracy
@@ -79,3 +81,22 @@ def test_live_flag_sets_single_frame_clusters(tmp_path, sim_flight) -> None:
     footprints = json.loads((out / "clusters.geojson").read_text())["features"]
     cluster_of = [f["properties"]["cluster"] for f in sorted(footprints, key=lambda f: f["properties"]["index"])]
     assert cluster_of == [0, *range(len(sim_flight.images) - 1)]
+
+
+TOLEDO = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "toledo" / "images"
+
+
+@pytest.mark.skipif(not TOLEDO.is_dir(), reason="needs ../shared/data/toledo")
+def test_live_windows_on_toledo_leave_no_deep_outliers(tmp_path) -> None:
+    # Both stereo partners of a live frame lie behind it. Depths only one of them sees,
+    # unconfirmed by an anchor, once put 3 568 of the DSM's 388 764 cells (0.9 %) more than
+    # 10 m below its 10th percentile, some 70 m below; with DepthRequest.min_views 2 none.
+    reg = load_registry()
+    over = {"input": {"images": str(TOLEDO)}, "clustering": {"max_frames": 1, "hold_for_tail": False}}
+    summary = Runner(load_config(reg, None, over), reg, tmp_path).run(sorted(TOLEDO.iterdir()))
+    assert len(summary.clusters) >= 20
+    dsm = read_raster(tmp_path / "dsm.tif", band=1)
+    z = dsm.data[np.isfinite(dsm.data) & (dsm.data != dsm.nodata)]
+    ground = float(np.percentile(z, 10))
+    assert z.size > 300_000
+    assert (z < ground - 10.0).mean() < 0.001, (ground, int((z < ground - 10.0).sum()), z.size)

@@ -100,7 +100,8 @@ def build_request(
 
     The middle frame's neighbours are its BA neighbours (made up to two by the
     pose anchors nearest in the stream when the window has fewer); another
-    frame's are given by :func:`_partners`.
+    frame's are given by :func:`_partners`. ``min_views`` comes from
+    :func:`min_views`.
     """
     ref_id = cluster.middle if reference is None else reference
     camera = result.camera or frames[ref_id].camera
@@ -133,8 +134,21 @@ def build_request(
     scaled = anchors.scaled(ref.camera.width / camera.width)
     return DepthRequest(
         cluster=cluster.id, reference=ref, neighbours=neighbours, anchors=scaled,
-        device=device, seed=seed,
+        device=device, seed=seed, min_views=min_views(ref_id, others),
     )
+
+
+def min_views(reference: int, neighbours: list[int]) -> int:
+    """The :attr:`~zedmap_gis.model.DepthRequest.min_views` of a depth request: 2 when the
+    reference has at least two stereo neighbours and all of them precede it in the stream
+    (a live window's frame against its pose anchors), else 1.
+
+    Such a frame's leading part is seen by one neighbour at most, so its stereo there has
+    no second opinion (on Toledo's live run, depths seen by one pair were 52 % of those
+    more than 10 m below the ground, filled ones 47 %); the next frames' depth maps see
+    that part again.
+    """
+    return 2 if len(neighbours) >= 2 and all(f < reference for f in neighbours) else 1
 
 
 def save_depth(path: Path, depth: DepthMap) -> None:

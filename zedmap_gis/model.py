@@ -447,6 +447,13 @@ class DepthRequest:
     multi-view backends), all resized to ``camera.width`` (the processing
     width). ``anchors`` are scaled to that resolution. ``device`` is
     ``"cpu"`` or ``"cuda"``; ``seed`` makes stochastic backends repeatable.
+
+    ``min_views``: a multi-view backend may leave unknown (NaN) what fewer
+    than this many neighbours confirm, when at least that many neighbours
+    were usable. The core asks for 2 when every neighbour comes before the
+    reference in the stream (a live window): what only one of them sees
+    (mostly the leading part of the image) two partners of a later frame see
+    again. Single-view backends ignore it.
     """
 
     cluster: int
@@ -455,6 +462,7 @@ class DepthRequest:
     anchors: Anchors
     device: str = "cpu"
     seed: int = 0
+    min_views: int = 1
 
 
 @dataclass

@@ -4,7 +4,8 @@ For each neighbour: rectify (:mod:`.rectify`), search the disparity range
 the anchors allow (:mod:`.range`), match with SGM and a left-right check
 (:mod:`.sgm`) and bring the disparity back to z-depth in the reference
 frame's own distorted pixel grid. The pairs are merged with a consistency
-test and checked against the anchors (:mod:`.merge`); holes with anchor
+test (depths fewer pairs confirm than the request's ``min_views`` are
+dropped) and checked against the anchors (:mod:`.merge`); holes with anchor
 support are filled edge-aware (:mod:`.fill`).
 
 Output: :class:`zedmap_gis.model.DepthMap` at exactly the reference image's
@@ -31,7 +32,7 @@ from zedmap_gis.model import CameraModel, DepthMap, DepthRequest, View, pixel_ra
 
 from .anchors import CleanAnchors, screen_anchors
 from .fill import fill_holes
-from .merge import check_against_anchors, merge_pairs, pair_scale, sample_at
+from .merge import anchor_confirmed, check_against_anchors, merge_pairs, pair_scale, sample_at
 from .params import StereoParams
 from .range import DisparityRange, coarse_range, range_from_anchors
 from .rectify import PairGeometry, build_grids, pair_geometry, to_reference
@@ -214,6 +215,15 @@ class StereoDepth:
             n_agree = np.zeros((h, w), np.int8)
             rel_sigma = np.full((h, w), np.nan, np.float32)
             merge_stats = {}
+        unconfirmed = np.zeros((h, w), dtype=bool)
+        if request.min_views > 1 and len(depths) >= request.min_views:
+            # The core marks what fewer views confirm as not needed (see DepthRequest.min_views);
+            # an anchor (a BA tie point) that agrees counts as a confirmation.
+            unconfirmed = np.isfinite(depth) & (n_agree < request.min_views)
+            unconfirmed &= ~anchor_confirmed(depth, unconfirmed, anchors, rel_tol=p.check_tol,
+                                             sigma_k=p.check_sigma, radius=p.confirm_radius * px)
+            depth = np.where(unconfirmed, np.float32(np.nan), depth)
+            merge_stats["unconfirmed_dropped"] = float(unconfirmed.mean())
         if p.edge_guard > 0 and depths:
             # Foreground fattening at depth edges survives SGM's left-right check; a pixel
             # seen by one pair only has no second opinion: drop it near a depth edge.
@@ -252,6 +262,9 @@ class StereoDepth:
             depth, filled, fill_support = fr.depth, fr.filled, fr.support
             support_frac = np.clip(fill_support / (2.0 * p.fill_min_anchors), 0.0, 1.0)
             confidence[filled] = (p.fill_confidence * (0.5 + 0.5 * support_frac[filled])).astype(np.float32)
+            if unconfirmed.any():  # not needed, so not filled either (filling them was worse)
+                depth = np.where(unconfirmed, np.float32(np.nan), depth)
+                filled &= ~unconfirmed
         timings["fill"] = time.perf_counter() - t
 
         depth = depth.astype(np.float32)
@@ -278,6 +291,7 @@ class StereoDepth:
             "anchor_check": check_stats,
             "merge": merge_stats,
             "pairs": [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in i.items()} for i in pairs_info],
+            "min_views": request.min_views,
             "fill_radius_px": p.fill_radius * px,
             "fill_min_anchors": p.fill_min_anchors,
         }

@@ -277,3 +277,42 @@ def check_against_anchors(
     out = depth.copy()
     out[rejected] = np.nan
     return AnchorCheck(out, rejected, resid, bad)
+
+
+def anchor_confirmed(
+    depth: np.ndarray,
+    mask: np.ndarray,
+    anchors: CleanAnchors,
+    rel_tol: float = 0.02,
+    sigma_k: float = 3.0,
+    radius: float = 24.0,
+    k: int = 8,
+    step: int = 4,
+) -> np.ndarray:
+    """Pixels of ``mask`` (H, W) bool whose depth (metres) agrees with at least one of
+    the ``k`` anchors nearest to them within ``radius`` pixels: within ``rel_tol``
+    (fraction) or ``sigma_k`` of the anchor's own relative sigma, as in
+    :func:`check_against_anchors`. The neighbours are looked up once per node of a
+    ``step``-pixel grid. A sparse tie point of the bundle adjustment that agrees is
+    a second opinion on a depth that one stereo pair alone has seen.
+    """
+    out = np.zeros(depth.shape, dtype=bool)
+    pv, pu = np.nonzero(mask & np.isfinite(depth))
+    if len(anchors) == 0 or len(pv) == 0:
+        return out
+    nv, nu = pv // step, pu // step
+    key = nv * (depth.shape[1] // step + 1) + nu
+    uniq, inverse = np.unique(key, return_inverse=True)
+    ncols = depth.shape[1] // step + 1
+    nodes = np.column_stack([(uniq % ncols) * step + step / 2.0, (uniq // ncols) * step + step / 2.0])
+    kk = min(k, len(anchors))
+    dist, idx = cKDTree(anchors.uv).query(nodes, k=kk, distance_upper_bound=radius)
+    dist, idx = dist.reshape(len(nodes), kk), idx.reshape(len(nodes), kk)
+    near = np.isfinite(dist)[inverse]  # (M, k)
+    idx = np.where(np.isfinite(dist), idx, 0)[inverse]
+    tol = np.maximum(rel_tol, sigma_k * anchors.sigma / anchors.depth)
+    za, ta = anchors.depth[idx], tol[idx]
+    z = depth[pv, pu][:, None]
+    agree = (near & (np.abs(z - za) <= ta * za)).any(axis=1)
+    out[pv[agree], pu[agree]] = True
+    return out

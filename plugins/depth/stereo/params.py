@@ -2,7 +2,7 @@
 
 Units: pixels are pixels of the reference image at the processing ``width``
 (or of the rectified grid for disparities, which has the same focal length),
-except the radii ``edge_guard``, ``check_radius``, ``fill_radius`` and ``fill_sigma_s``,
+except the radii ``edge_guard``, ``check_radius``, ``confirm_radius``, ``fill_radius`` and ``fill_sigma_s``,
 which are pixels *at a 1024-pixel processing width* and scale with the width
 (the same ground distance at every width); depths are z-depths in metres;
 fractions are plain ratios (0.01 = 1 %).
@@ -75,6 +75,19 @@ class StereoParams(DepthParams):
     those that agree, stereo pixels that agree with none of the nearby
     anchors are rejected (then filled if supported).
 
+    Confirmation (requests with ``min_views`` 2, the core's live windows,
+    whose neighbours all lie behind the frame): a depth seen by one pair only
+    is kept when one of the 8 anchors nearest to it within ``confirm_radius``
+    pixels agrees with it (``check_tol`` / ``check_sigma``), else dropped and
+    not filled (later frames see it again). Measured on live runs (batch):
+    Toledo keeps 374 600 DSM cells, 9 of them more than 10 m below the
+    ground (4 861 of 388 800 without the rule); Brighton 344 400 cells whose
+    cloud lies 0.249 m (median) / 1.71 m (p95) from the reference after the
+    vertical shift (433 200 cells at 0.270 / 2.26 m without the rule); the
+    demo flight's shape RMSE 1.11 m (1.14 m without, 1.30 m when the dropped
+    pixels are filled). Without the anchors' confirmation (every one-pair
+    depth dropped) Brighton keeps 227 000 cells only.
+
     Filling: a hole pixel is filled only when ``fill_min_anchors`` anchors
     lie within ``fill_radius`` pixels; the edge-aware interpolation is a
     domain transform with ``fill_sigma_s`` (pixels) and ``fill_sigma_r``
@@ -120,6 +133,7 @@ class StereoParams(DepthParams):
     check_tol: float = 0.02
     check_sigma: float = 3.0
     check_radius: float = 24.0
+    confirm_radius: float = 48.0
     fill_radius: float = 80.0
     fill_min_anchors: int = 3
     fill_sigma_s: float = 24.0
