@@ -20,6 +20,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -935,7 +936,9 @@ def test_preview_rewrite_is_atomic(tmp_path: Path) -> None:
 
 
 def test_runner_preview_hook(tmp_path: Path) -> None:
-    """The runner writes previews every ``preview_every`` fused maps, only in live mode, one at a time."""
+    """The runner writes previews every ``preview_every`` fused maps, only in live mode, one at a time,
+    and after one the next waits as long as that one took (a pause's does not). The preview
+    thread is replaced by a direct call here; test_preview_thread runs the real one."""
     views = box_views(3, 15.0, 128, Similarity())
     registry = load_registry()
     fuser = registry.create("fuser", "tsdf", registry.get("fuser", "tsdf").impl.params_type(), None)
@@ -943,13 +946,15 @@ def test_runner_preview_hook(tmp_path: Path) -> None:
     fake = SimpleNamespace(
         config=SimpleNamespace(products=SimpleNamespace(preview_every=2, dsm_cell=0.0)),
         live_previews=False, stages={"fuser": fuser}, _depth_records=[], _previews_done=0, _maps_done=0,
-        _preview_at=None, _maps_previewed=0,
+        _preview_at=None, _maps_previewed=0, _finished=False, _preview_not_before=0.0,
         _count_lock=threading.Lock(), _preview_lock=threading.Lock(), _preview_mosaic=None,
         _fuse_lock=threading.Lock(), _solver=None, out_dir=tmp_path,
         local_frame=LocalFrame(crs=None, origin=np.zeros(3), georeferenced=False, metric=True),
         log=lambda event, **kw: events.append(event), timer=SimpleNamespace(add=lambda *a, **k: None),
     )
     fake._write_previews = lambda: Runner._write_previews(fake)
+    fake._start_preview = lambda: Runner._preview_job(fake)
+    fake._maybe_write_previews = lambda: Runner._maybe_write_previews(fake)
     for v in views:
         fuser.integrate(v)
         fake._maps_done += 1
@@ -977,6 +982,52 @@ def test_runner_preview_hook(tmp_path: Path) -> None:
     assert events == ["preview_written"] * 2 and fake._preview_at is None
     Runner._maybe_write_previews(fake)
     assert events == ["preview_written"] * 2
+    # Due by count, but the last preview ended less than PREVIEW_REST times its duration ago: it waits.
+    fake._maps_done = 4
+    assert fake._preview_not_before > time.monotonic()
+    Runner._maybe_write_previews(fake)
+    assert events == ["preview_written"] * 2
+    fake._preview_not_before = time.monotonic() - 1.0
+    Runner._maybe_write_previews(fake)
+    assert events == ["preview_written"] * 3
+    assert not fake._preview_lock.locked()
+    fake._finished = True  # the run writes its products: no more previews
+    fake._maps_done, fake._preview_not_before = 6, 0.0
+    Runner._maybe_write_previews(fake)
+    assert events == ["preview_written"] * 3
+
+
+def test_preview_thread_lets_the_fusing_thread_go_on(tmp_path: Path) -> None:
+    """A due preview is written on the runner's preview thread: the thread that fused the map
+    returns at once; one that comes due meanwhile is left to that thread; the run waits for
+    it before writing its products."""
+    started, release = threading.Event(), threading.Event()
+    events: list[str] = []
+
+    def slow_preview() -> None:
+        started.set()
+        release.wait(10)
+        events.append(threading.current_thread().name)
+
+    fake = SimpleNamespace(
+        config=SimpleNamespace(products=SimpleNamespace(preview_every=1)), live_previews=True,
+        stages={"fuser": object()}, _finished=False, _previews_done=0, _maps_done=1, _preview_at=None,
+        _maps_previewed=0, _preview_not_before=0.0, _count_lock=threading.Lock(),
+        _preview_lock=threading.Lock(), _preview_thread=None, _write_previews=slow_preview,
+    )
+    fake._start_preview = lambda: Runner._start_preview(fake)
+    fake._preview_job = lambda: Runner._preview_job(fake)
+    fake._maybe_write_previews = lambda: Runner._maybe_write_previews(fake)
+    t = time.monotonic()
+    Runner._maybe_write_previews(fake)
+    assert started.wait(5) and time.monotonic() - t < 5  # returned while the preview runs
+    fake._maps_done = 2
+    Runner._maybe_write_previews(fake)  # being written: left to the preview thread
+    assert events == []
+    release.set()
+    Runner._stop_previews(fake)
+    assert events and all(name.startswith("zedmap-preview") for name in events)
+    assert not fake._preview_lock.locked()
 
 
 def test_plugins_registered() -> None:

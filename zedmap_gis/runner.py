@@ -19,7 +19,7 @@ import logging
 import threading
 import time
 from collections.abc import Iterable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +42,11 @@ from .stages import StageContext, StreamPause
 logger = logging.getLogger("zedmap_gis")
 
 STOP_POINTS = ("clusters", "ba", "depth", "all")
+
+#: After a live preview that took T seconds, the next waits at least ``PREVIEW_REST * T``
+#: (a pause's does not): previews take at most a quarter of one core however large the map
+#: grows, and leave the rest to the frames (on 2 cores they compete for the same CPU).
+PREVIEW_REST = 3.0
 
 
 @dataclass
@@ -187,8 +192,10 @@ class Runner:
         self._maps_previewed = 0  # fused maps drawn in the last preview
         self._maps_done = 0  # depth maps fused (any thread)
         self._count_lock = threading.Lock()
-        self._preview_lock = threading.Lock()
+        self._preview_lock = threading.Lock()  # held while a preview is due or being written
         self._preview_mosaic: Any = None  # the live previews' drawing (zedmap watch)
+        self._preview_thread: ThreadPoolExecutor | None = None
+        self._preview_not_before = 0.0  # monotonic time before which no preview starts (but a pause's)
 
         self.context = StageContext(out_dir=self.out_dir, log=self.log, config=config.to_dict())
         self.clusterer = Clusterer(
@@ -566,31 +573,57 @@ class Runner:
         """Live ``preview_dsm.tif``/``preview_ortho.tif`` every ``products.preview_every`` fused clusters,
         and once the maps made before a pause of the stream are fused (:meth:`pause`).
 
-        Only with :attr:`live_previews` (``zedmap watch``); the fuser's snapshot is
-        taken under the fusion lock; files are replaced atomically; a failure is
-        logged and never stops the run. Called by whichever thread fused a map:
-        one preview is written at a time, and a thread that finds one being
-        written leaves it to that one.
+        Only with :attr:`live_previews` (``zedmap watch``). Called by whichever
+        thread fused a map; the preview is written on the runner's own preview
+        thread (:meth:`_start_preview`), so that the depth and fusion worker
+        goes on with the next frame (a preview of a 2.4-million-point map takes
+        about 1.8 s on 2 cores). One preview at a time: one that comes due while
+        another is being written is written after it. After a preview, the next
+        waits :data:`PREVIEW_REST` times as long as that one took, except the
+        one a pause asked for.
         """
         every = self.config.products.preview_every
-        if not self.live_previews or every <= 0 or "fuser" not in self.stages:
+        if not self.live_previews or every <= 0 or "fuser" not in self.stages or self._finished:
             return
         if not self._preview_lock.acquire(blocking=False):
-            return
-        try:
-            with self._count_lock:
-                done = self._maps_done
-                paused = self._preview_at is not None and done >= self._preview_at
-                if paused:
-                    self._preview_at = None
+            return  # one is being written; it looks again when done
+        with self._count_lock:
+            done = self._maps_done
+            paused = self._preview_at is not None and done >= self._preview_at
             due = done // every
-            if due <= self._previews_done and not paused:
+            if not paused and (due <= self._previews_done or time.monotonic() < self._preview_not_before):
+                self._preview_lock.release()
                 return
+            if paused:
+                self._preview_at = None
             self._previews_done = due
             self._maps_previewed = done
+        self._start_preview()
+
+    def _start_preview(self) -> None:
+        """Write a preview on the preview thread (started on first use); it releases
+        ``_preview_lock`` when done."""
+        if self._preview_thread is None:
+            self._preview_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="zedmap-preview")
+        try:
+            self._preview_thread.submit(self._preview_job)
+        except RuntimeError:  # shut down: the run is finishing and writes its products
+            self._preview_lock.release()
+
+    def _preview_job(self) -> None:
+        t = time.monotonic()
+        try:
             self._write_previews()
         finally:
+            now = time.monotonic()
+            self._preview_not_before = now + PREVIEW_REST * (now - t)
             self._preview_lock.release()
+        self._maybe_write_previews()  # one may have come due (a pause) while this one was written
+
+    def _stop_previews(self) -> None:
+        """Wait for a preview being written (before the products are written)."""
+        if self._preview_thread is not None:
+            self._preview_thread.shutdown(wait=True)
 
     def _write_previews(self) -> None:
         from .products.preview import PreviewMosaic, write_previews
@@ -663,6 +696,7 @@ class Runner:
                     + (f" ({len(self.skipped)} skipped: {self.skipped[0]['reason']})" if self.skipped else "")
                 )
             self._collect_finished(wait=True)
+            self._stop_previews()
             if self._solver is not None and self._solver.params.final_adjustment and self.windows:
                 self._final_adjustment()
             if self._solver is not None:
