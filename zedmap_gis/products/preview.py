@@ -102,16 +102,15 @@ class _Canvas:
         z = pts[:, 2]
         H, count, rgb = self.H.reshape(-1), self.count.reshape(-1), self.rgb.reshape(-1, 3)
         count += np.bincount(flat, minlength=H.size)
-        order = np.lexsort((z, flat))
-        fs = flat[order]
-        last = np.r_[fs[1:] != fs[:-1], True]
-        cells, zmax = fs[last], z[order][last]
-        higher = zmax >= H[cells]  # ties go to the later point, as within a chunk
-        H[cells[higher]] = zmax[higher]
+        # Max per cell with an unbuffered ufunc (no sort: about 10 x faster than a lexsort on
+        # 2 million points); a cell's colour is its top point's (on a tie with an earlier
+        # chunk, this chunk's; between tied points of one chunk, any one of them).
+        np.maximum.at(H, flat, z)
+        top = z >= H[flat]
         if colors is None or len(colors) != len(pts):
-            rgb[cells[higher]] = 128
+            rgb[flat[top]] = 128
         else:
-            rgb[cells[higher]] = np.asarray(colors)[order][last][higher]
+            rgb[flat[top]] = np.asarray(colors)[top]
 
     def render(self) -> tuple[Grid, np.ndarray, np.ndarray, np.ndarray]:
         """The grid around the points (one-cell border) and its H (NaN where empty), count, RGBA."""
@@ -162,7 +161,7 @@ class PreviewMosaic:
     def build(self, cloud: PointCloud | CloudChunks, georef: Similarity | None, local_frame: LocalFrame,
               config: Any = None) -> Products:
         """Preview products (``preview=True``): coarse DSM and highest-point-colour ortho on one grid."""
-        from . import cloud_to_local, frame_tags
+        from . import frame_tags
 
         georef = georef or Similarity()
         products = Products(frame=local_frame, preview=True)
@@ -170,9 +169,14 @@ class PreviewMosaic:
             return products
         cell = preview_cell(cloud, georef, config)
 
+        # Model frame -> CRS in one affine map (the georeferencing, then the local frame's
+        # origin); a preview needs neither the normals nor the local-frame copy.
+        A = georef.s * np.asarray(georef.R, dtype=float)
+        b = np.asarray(georef.t, dtype=float) + np.asarray(local_frame.origin, dtype=float)
+
         def draw(canvas: _Canvas, chunk: PointCloud) -> None:
-            local = cloud_to_local(chunk, georef)
-            canvas.add(local_frame.to_crs(local.points), local.colors)
+            pts = np.asarray(chunk.points, dtype=float)
+            canvas.add(pts @ A.T + b if len(pts) else np.zeros((0, 3)), chunk.colors)
 
         chunked = isinstance(cloud, CloudChunks)
         settled = cloud.settled if chunked else 0
