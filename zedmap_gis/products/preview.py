@@ -169,14 +169,12 @@ class PreviewMosaic:
             return products
         cell = preview_cell(cloud, georef, config)
 
-        # Model frame -> CRS in one affine map (the georeferencing, then the local frame's
+        # Model frame -> CRS in one similarity (the georeferencing, then the local frame's
         # origin); a preview needs neither the normals nor the local-frame copy.
-        A = georef.s * np.asarray(georef.R, dtype=float)
-        b = np.asarray(georef.t, dtype=float) + np.asarray(local_frame.origin, dtype=float)
+        to_crs = Similarity(georef.s, georef.R, np.asarray(georef.t, dtype=float) + local_frame.origin)
 
         def draw(canvas: _Canvas, chunk: PointCloud) -> None:
-            pts = np.asarray(chunk.points, dtype=float)
-            canvas.add(pts @ A.T + b if len(pts) else np.zeros((0, 3)), chunk.colors)
+            canvas.add(to_crs.apply(chunk.points), chunk.colors)
 
         chunked = isinstance(cloud, CloudChunks)
         settled = cloud.settled if chunked else 0

@@ -205,6 +205,21 @@ class AnchorCheck:
         }
 
 
+def anchor_tolerance(anchors: CleanAnchors, rel_tol: float, sigma_k: float) -> np.ndarray:
+    """Per anchor (N,): the relative depth difference it tolerates, ``rel_tol`` (fraction)
+    or ``sigma_k`` of its own relative sigma, whichever is larger."""
+    return np.maximum(rel_tol, sigma_k * anchors.sigma / anchors.depth) if len(anchors) else np.zeros(0)
+
+
+def _nearest_anchors(anchors: CleanAnchors, nodes: np.ndarray, k: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` anchors nearest to each node (M, 2) pixels within ``radius`` pixels:
+    ``near`` (M, k) bool and ``idx`` (M, k) anchor indices (0 where not near)."""
+    kk = min(k, len(anchors))
+    dist, idx = cKDTree(anchors.uv).query(nodes, k=kk, distance_upper_bound=radius)
+    near = np.isfinite(dist).reshape(len(nodes), kk)
+    return near, np.where(near, idx.reshape(len(nodes), kk), 0)
+
+
 def check_against_anchors(
     depth: np.ndarray,
     anchors: CleanAnchors,
@@ -231,7 +246,7 @@ def check_against_anchors(
     zs = sample_at(depth, anchors.uv) if n else np.zeros(0)
     with np.errstate(invalid="ignore", divide="ignore"):
         resid = (zs - anchors.depth) / anchors.depth if n else np.zeros(0)
-    tol = np.maximum(rel_tol, sigma_k * anchors.sigma / anchors.depth) if n else np.zeros(0)
+    tol = anchor_tolerance(anchors, rel_tol, sigma_k)
     # An anchor on a depth edge may sit a pixel off its surface: it disagrees only
     # when no stereo depth within ``edge_px`` pixels matches it.
     zw = closest_in_window(depth, anchors.uv, anchors.depth, edge_px) if n else np.zeros(0)
@@ -249,11 +264,7 @@ def check_against_anchors(
     cand = np.flatnonzero(n_bad_near >= 2)
     if len(cand) == 0:
         return AnchorCheck(depth, rejected, resid, bad)
-    kk = min(k, n)
-    dist, idx = cKDTree(anchors.uv).query(nodes[cand], k=kk, distance_upper_bound=radius)
-    dist, idx = dist.reshape(len(cand), kk), idx.reshape(len(cand), kk)
-    near_c = np.isfinite(dist)
-    idx_c = np.where(near_c, idx, 0)
+    near_c, idx_c = _nearest_anchors(anchors, nodes[cand], k, radius)
     n_bad = (near_c & bad[idx_c]).sum(axis=1)
     n_good = (near_c & good[idx_c]).sum(axis=1)
     sus = (n_bad >= 2) & (n_bad > n_good)
@@ -300,18 +311,12 @@ def anchor_confirmed(
     pv, pu = np.nonzero(mask & np.isfinite(depth))
     if len(anchors) == 0 or len(pv) == 0:
         return out
-    nv, nu = pv // step, pu // step
-    key = nv * (depth.shape[1] // step + 1) + nu
-    uniq, inverse = np.unique(key, return_inverse=True)
     ncols = depth.shape[1] // step + 1
+    uniq, inverse = np.unique((pv // step) * ncols + pu // step, return_inverse=True)
     nodes = np.column_stack([(uniq % ncols) * step + step / 2.0, (uniq // ncols) * step + step / 2.0])
-    kk = min(k, len(anchors))
-    dist, idx = cKDTree(anchors.uv).query(nodes, k=kk, distance_upper_bound=radius)
-    dist, idx = dist.reshape(len(nodes), kk), idx.reshape(len(nodes), kk)
-    near = np.isfinite(dist)[inverse]  # (M, k)
-    idx = np.where(np.isfinite(dist), idx, 0)[inverse]
-    tol = np.maximum(rel_tol, sigma_k * anchors.sigma / anchors.depth)
-    za, ta = anchors.depth[idx], tol[idx]
+    near, idx = _nearest_anchors(anchors, nodes, k, radius)
+    near, idx = near[inverse], idx[inverse]  # (M, k) per masked pixel
+    za, ta = anchors.depth[idx], anchor_tolerance(anchors, rel_tol, sigma_k)[idx]
     z = depth[pv, pu][:, None]
     agree = (near & (np.abs(z - za) <= ta * za)).any(axis=1)
     out[pv[agree], pu[agree]] = True
