@@ -48,6 +48,7 @@ def test_run_command_flags() -> None:
         "/x/zedmap", "/data/images", "/data/out", gnss="/data/g.csv", camera="/data/c.json",
         markers="/data/gcp_list.txt", matcher="orb", ba="scipy", depth="stereo", fuser="tsdf",
         width=512, dsm_cell=0.25, crs="EPSG:32633", depth_frames="window",
+        gcp="/data/control.txt", check_points=" G1, G2 ,",
     )
     assert cmd[:6] == ["/x/zedmap", "run", "/data/images", "-o", "/data/out", "--progress"]
     assert cmd[6] == "json"
@@ -56,7 +57,10 @@ def test_run_command_flags() -> None:
         "--gnss": "/data/g.csv", "--camera": "/data/c.json", "--markers": "/data/gcp_list.txt",
         "--matcher": "orb", "--ba": "scipy", "--depth": "stereo", "--fuser": "tsdf",
         "--width": "512", "--dsm-cell": "0.25", "--crs": "EPSG:32633", "--depth-frames": "window",
+        "--gcp": "/data/control.txt", "--check-points": "G1,G2",
     }
+    # check points without a control file mean nothing: left out
+    assert "--check-points" not in commands.run_command("zedmap", "i", "o", check_points="G1")
     # optional files left out, automatic CRS: no flags
     for crs in (None, "", "auto", "  "):
         short = commands.run_command("zedmap", "i", "o", width=1024, dsm_cell=0.0, crs=crs, depth_frames="middle")
@@ -71,9 +75,10 @@ def test_run_command_matches_the_cli_parser() -> None:
     cmd = commands.run_command(
         ZEDMAP, "imgs", "out", gnss="g.csv", camera="c.json", markers="m.txt", config="c.toml",
         matcher="sift", ba="scipy", depth="stereo", fuser="tsdf", width=640, dsm_cell=0.5, crs="EPSG:25833",
-        depth_frames="all",
+        depth_frames="all", gcp="gcp.txt", check_points="A,B",
     )
     args = build_parser().parse_args(cmd[1:])
+    assert (args.gcp, args.check_points) == ("gcp.txt", ["A", "B"])
     assert (args.command, str(args.images), str(args.output), args.progress) == ("run", "imgs", "out", "json")
     assert (args.gnss, args.camera, args.markers, str(args.config)) == ("g.csv", "c.json", "m.txt", "c.toml")
     assert (args.matcher, args.ba, args.depth, args.fuser) == ("sift", "scipy", "stereo", "tsdf")
@@ -568,6 +573,9 @@ def test_qgis_reconstruct_enums_come_from_zedmap_plugins(qgis_env: dict) -> None
     block = text[text.index("\nDEPTH_FRAMES:"):].split("\n\n")[0].split("Acceptable values")[0]
     listed = [line.split(": ", 1)[1].strip() for line in block.splitlines() if line.strip().startswith("- ")]
     assert listed == ["middle", "window", "all"], block
+    # ground control: an optional GCP list and its check points
+    assert "\nGCP:" in text and "\nCHECK_POINTS:" in text
+    assert "Ground control points" in text
 
 
 @qgis

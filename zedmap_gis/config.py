@@ -12,6 +12,12 @@ implementation's parameters)::
     flight_height = 60.0         # metres above ground, optional
     use_gnss = true
 
+    [control]                    # optional ground control (surveyed markers)
+    gcp = "flight/gcp_control.txt"
+    check_points = ["GCP03"]     # markers of that list kept out of the fit
+    sigma_xy = 0.03              # metres
+    sigma_z = 0.05
+
     [clustering]
     min_overlap = 0.10
     mode = "auto"                # auto | overlap | triples
@@ -104,6 +110,31 @@ class ClusteringConfig:
 
 
 @dataclass
+class ControlConfig:
+    """Ground control points: markers with surveyed coordinates that fix the georeference.
+
+    ``gcp`` a GCP list (OpenDroneMap's ``gcp_list.txt`` format, see
+    :mod:`zedmap_gis.metrics.markers`) whose markers are triangulated with the
+    bundle-adjusted poses and tie the model frame to their coordinates in the
+    final similarity (scale, rotation, shift: :mod:`zedmap_gis.control`),
+    next to the GNSS fixes and gimbal attitudes; ``check_points`` names of
+    markers of that list kept out of the fit (evaluated instead, as
+    independent checks); ``sigma_xy`` / ``sigma_z`` (metres, one sigma) the
+    trust in a control point's surveyed and triangulated position; a control
+    point more than ``reject_k`` sigmas off the fit of the others is rejected
+    (reported) while at least three remain. Needs GNSS (a georeferenced
+    project frame); without a GCP list the georeference comes from GNSS and
+    gimbal attitudes alone, as in the paper.
+    """
+
+    gcp: str | None = None
+    check_points: list[str] = field(default_factory=list)
+    sigma_xy: float = 0.03
+    sigma_z: float = 0.05
+    reject_k: float = 4.0
+
+
+@dataclass
 class ProductsConfig:
     """Which writers run, the DSM grid and live previews.
 
@@ -136,7 +167,7 @@ DEFAULT_IMPLEMENTATIONS = {
     "executor": "thread",
 }
 
-SECTIONS = ("input", "clustering", "products", *DEFAULT_IMPLEMENTATIONS)
+SECTIONS = ("input", "control", "clustering", "products", *DEFAULT_IMPLEMENTATIONS)
 
 
 @dataclass
@@ -153,6 +184,7 @@ class RunConfig:
     fuser: StageConfig
     executor: StageConfig
     output: str = ""
+    control: ControlConfig = field(default_factory=ControlConfig)
 
     def stage(self, name: str) -> StageConfig:
         return getattr(self, name)
@@ -160,6 +192,7 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {
             "input": dataclasses.asdict(self.input),
+            "control": dataclasses.asdict(self.control),
             "clustering": dataclasses.asdict(self.clustering),
             "products": dataclasses.asdict(self.products),
         }
@@ -300,6 +333,9 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         for key in ("images", "gnss", "camera", "markers"):
             if isinstance(inp.get(key), str) and inp[key] and not Path(inp[key]).is_absolute():
                 inp[key] = str((path.parent / inp[key]).resolve())
+    ctl = data.get("control")
+    if isinstance(ctl, dict) and isinstance(ctl.get("gcp"), str) and ctl["gcp"] and not Path(ctl["gcp"]).is_absolute():
+        ctl["gcp"] = str((path.parent / ctl["gcp"]).resolve())
     return data
 
 
@@ -349,6 +385,9 @@ def resolve_config(
     if clu.max_frames < 1:
         raise ConfigError(f"clustering.max_frames must be at least 1, not {clu.max_frames}")
     prod = build_dataclass(ProductsConfig, raw.get("products", {}), "products")
+    ctl = build_dataclass(ControlConfig, raw.get("control", {}), "control")
+    if min(ctl.sigma_xy, ctl.sigma_z) <= 0 or ctl.reject_k <= 0:
+        raise ConfigError("control.sigma_xy, control.sigma_z and control.reject_k must be positive")
     if stop_after == "all":
         for w in prod.writers:
             registry.get("writer", w)
@@ -369,7 +408,7 @@ def resolve_config(
     output = raw.get("output", "")
     if isinstance(output, dict):
         output = output.get("dir", "")
-    return RunConfig(input=inp, clustering=clu, products=prod, output=str(output), **stages)
+    return RunConfig(input=inp, clustering=clu, products=prod, output=str(output), control=ctl, **stages)
 
 
 def _field_names(cls: type) -> set[str]:

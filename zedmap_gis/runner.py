@@ -22,7 +22,7 @@ from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,6 +38,10 @@ from .plugins import Registry
 from .progress import Progress, silent
 from .runlog import RunLog
 from .stages import StageContext, StreamPause
+
+if TYPE_CHECKING:
+    from .control import GroundControl
+    from .georef import Similarity
 
 logger = logging.getLogger("zedmap_gis")
 
@@ -170,6 +174,15 @@ class Runner:
         inp = config.input
         self.camera_file: CameraModel | None = read_camera_file(inp.camera) if inp.camera else None
         self.gnss_csv: dict[str, GnssFix] | None = read_gnss_csv(inp.gnss) if inp.gnss else None
+        ctl = config.control
+        self.control: GroundControl | None = None
+        if ctl.gcp:
+            from .control import load_ground_control
+
+            if not inp.use_gnss:
+                raise ZedmapError("ground control (control.gcp) needs GNSS, but input.use_gnss is false", ctl.gcp)
+            self.control = load_ground_control(ctl.gcp, ctl.check_points, ctl.sigma_xy, ctl.sigma_z)
+        self._georef: tuple[Similarity, dict[str, Any]] | None = None
         self.frames: dict[int, Frame] = {}
         self.skipped: list[dict[str, str]] = []
         self.clusters: list[Cluster] = []
@@ -762,6 +775,57 @@ class Runner:
         self.timer.add("refusion", time.monotonic() - t)
         self._final_stats["refusion_seconds"] = round(time.monotonic() - t, 3)
 
+    def final_georef(self) -> tuple[Similarity | None, dict[str, Any]]:
+        """The similarity model -> project frame of the run (computed once it has finished): from
+        the GNSS fixes and gimbal attitudes of every adjusted frame, and from the ground
+        control points when ``control.gcp`` is set (:mod:`zedmap_gis.control`)."""
+        if self._solver is None:
+            return None, {"status": "no BA"}
+        if self._georef is not None:
+            return self._georef
+        from .control import control_observations
+        from .georef import Similarity
+        from .products.cameras import local_poses, window_cameras
+
+        control, records = None, None
+        if self.control is not None:
+            try:
+                if self.local_frame is None:
+                    raise ZedmapError("ground control needs a georeferenced run: no frame was placed",
+                                      self.control.gcp.path)
+                self._solver.localize_pending()
+                control, records = control_observations(
+                    self.control, local_poses(self.windows, Similarity(), fallback_poses=False),
+                    window_cameras(self.frames, self.windows), self.frames, self.local_frame,
+                )
+            except ZedmapError as exc:
+                self.log.warning(f"ground control not used: {exc}")
+                records = {"status": "error", "message": str(exc)}
+        georef, stats = self._solver.final_georef(control, self.config.control.reject_k)
+        if self.control is not None:
+            summary: dict[str, Any] = dict(stats.pop("control", None) or {"points": 0, "used": 0})
+            summary.update(gcp=str(self.control.gcp.path), check_points=sorted(self.control.check_points))
+            if isinstance(records, dict) and records.get("status") == "error":
+                summary["error"] = records["message"]
+            elif records is not None:
+                res = summary.pop("residuals", {})
+                for name, rec in records.items():
+                    if name in res:
+                        rec.update(res[name])
+                        if not res[name]["used"]:
+                            rec["status"] = "rejected"
+                            rec["reason"] = f"more than {self.config.control.reject_k:g} sigmas off the others' fit"
+                summary["markers"] = records
+                used = sorted(n for n, r in records.items() if r["status"] == "control")
+                summary["names"] = used
+                if len(used) < 3:
+                    self.log.warning(f"{self.control.gcp.path}: only {len(used)} control point(s) triangulated: "
+                                     "the georeference rests mostly on GNSS")
+            stats["control"] = summary
+        if self._finished:  # the windows do not change any more
+            self._georef = (georef, stats)
+        return georef, stats
+
     def _write_products(self) -> dict[str, str]:
         written: dict[str, str] = {}
         clusters_path = self.out_dir / "clusters.geojson"
@@ -774,9 +838,7 @@ class Runner:
         t = time.monotonic()
         fused = [self.stages["fuser"].finalize()]  # handed on below without a reference here
         self.timer.add("fusion_finalize", time.monotonic() - t)
-        georef, georef_stats = (
-            self._solver.final_georef() if self._solver is not None else (None, {"status": "no BA"})
-        )
+        georef, georef_stats = self.final_georef()
         self.log("georeference", **georef_stats)
         t = time.monotonic()
         products = build_products(

@@ -10,10 +10,12 @@ One record per frame that has a final pose::
                  "C": [x, y, z],                 # camera centre, CRS metres
                  "yaw": ..., "pitch": ..., "roll": ...,   # degrees
                  "camera": {...},                # full-resolution CameraModel
-                 "clusters": [0, 1], "gnss": [x, y, z] or null}]}
+                 "clusters": [0, 1], "gnss": [x, y, z] or null}],
+     "ground_control": ["GCP03", ...]}   # markers the georeference was fitted to
 
 ``zedmap evaluate --markers GCP_LIST --run OUT`` reads it
-(:func:`zedmap_gis.metrics.markers.read_poses`).
+(:func:`zedmap_gis.metrics.markers.read_poses`) and leaves the
+``ground_control`` markers out of paper Eq. 4 (they are not independent checks).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from zedmap_gis.geometry import ypr_from_rotation
 from zedmap_gis.hookspecs import hookimpl
 from zedmap_gis.io.atomic import write_json_atomic
 from zedmap_gis.model import CameraModel, Frame, Products
+from zedmap_gis.products.cameras import window_cameras
 from zedmap_gis.stages import Implementation, WriterParams
 
 CONVENTIONS = (
@@ -41,25 +44,7 @@ CONVENTIONS = (
 def final_cameras(products: Products) -> dict[int, CameraModel]:
     """Each posed frame's full-resolution camera: from the latest successful window that
     adjusted it (refined intrinsics), else the frame's own camera."""
-    frames = {f.index: f for f in products.frames}
-    cams: dict[int, CameraModel] = {}
-    for i, f in frames.items():
-        if f.camera is not None:
-            cams[i] = f.camera
-    from_window: set[int] = set()
-    for w in products.windows:  # in cluster order: the latest window that adjusted a frame wins
-        if w.fallback or w.camera is None:
-            continue
-        for i in w.poses:
-            if i in w.fixed and i in from_window:
-                continue  # held fixed here: its pose (and camera) come from an earlier window
-            cam = w.camera
-            f = frames.get(i)
-            if f is not None and cam.width != f.width:
-                cam = cam.scaled_to_width(f.width)
-            cams[i] = cam
-            from_window.add(i)
-    return cams
+    return window_cameras({f.index: f for f in products.frames}, products.windows)
 
 
 def poses_document(products: Products) -> dict[str, Any]:
@@ -106,6 +91,7 @@ def poses_document(products: Products) -> dict[str, Any]:
         "metric": bool(lf.metric),
         "preview": bool(products.preview),
         "conventions": CONVENTIONS,
+        "ground_control": sorted(((products.report.get("georef") or {}).get("control") or {}).get("names") or []),
         "frames": records,
     }
 

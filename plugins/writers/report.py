@@ -291,9 +291,14 @@ def fig_track(products: Products, markers: dict[str, Any] | None) -> str | None:
     if markers:
         ref = np.array([v["reference"] for v in markers.values()])
         meas = np.array([v["status"] == "measured" for v in markers.values()])
+        ctl = np.array([v["status"] == "control" for v in markers.values()])
         if len(ref):
             ax.scatter(ref[meas, 0], ref[meas, 1], marker="^", s=40, facecolor="gold", edgecolor="k",
                        label="markers (measured)", zorder=4)
+            if ctl.any():
+                ax.scatter(ref[ctl, 0], ref[ctl, 1], marker="s", s=40, facecolor="tab:red", edgecolor="k",
+                           label="ground control", zorder=4)
+            meas = meas | ctl
             if (~meas).any():
                 ax.scatter(ref[~meas, 0], ref[~meas, 1], marker="^", s=40, facecolor="none", edgecolor="k",
                            label="markers (unmeasured)", zorder=4)
@@ -379,7 +384,9 @@ def build_report(
         try:
             gcp = parse_gcp_list(markers_path)
             poses = pose_set_from_document(poses_document(products))
-            quality["markers"] = evaluate_markers(gcp, poses, min_separation=params.min_separation)
+            control = ((products.report.get("georef") or {}).get("control") or {}).get("names") or []
+            quality["markers"] = evaluate_markers(gcp, poses, min_separation=params.min_separation,
+                                                  control=control)
             marker_records = quality["markers"]["markers"]
         except ZedmapError as exc:
             quality["markers"] = {"status": "error", "message": str(exc)}
@@ -505,6 +512,19 @@ def render_html(report: dict[str, Any], figures: dict[str, str]) -> str:
                 ("frames", report["frames"]["total"]), ("frames with a final pose", report["frames"]["posed"]),
                 ("frame status", report["frames"]["status"]), ("clusters", report["clusters"])]),
     ]
+    gc = (report.get("run", {}).get("georef") or {}).get("control")
+    if gc:
+        parts.append("<h2>Ground control</h2>")
+        parts.append(_table([
+            ("GCP list", gc.get("gcp")), ("control points used / offered", f"{gc.get('used')} / {gc.get('points')}"),
+            ("check points (kept out of the fit)", gc.get("check_points") or "none"),
+            ("control residual RMSE xy / z (m)", [gc.get("rmse_xy_m"), gc.get("rmse_z_m")]),
+        ] + ([("error", gc["error"])] if gc.get("error") else [])))
+        if gc.get("markers"):
+            parts.append(_grid_table(
+                ["marker", "status", "views", "dx (m)", "dy (m)", "dz (m)", "reproj. (px)", "note"],
+                [[k, v.get("status"), v.get("n_views"), v.get("dx"), v.get("dy"), v.get("dz"),
+                  v.get("reprojection_px"), v.get("reason", "")] for k, v in gc["markers"].items()]))
     q = report["quality"]
     parts.append("<h2>Quality</h2>")
     d = q.get("dsm")
@@ -532,6 +552,7 @@ def render_html(report: dict[str, Any], figures: dict[str, str]) -> str:
             ("GCP list", m.get("gcp_list")),
             ("markers measured / listed", f"{m['n_measured']} / {m['n_markers']}"),
             ("unmeasured", m["unmeasured"] or "none"),
+            ("ground control points (left out of Eq. 4)", m.get("control") or "none"),
             ("pairs", s["n_pairs"]),
             ("mean horizontal separation error (m)", s["mean_err_xy"]),
             ("mean relative horizontal error (%)", s["mean_rel_xy"]),

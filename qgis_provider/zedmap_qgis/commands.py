@@ -40,7 +40,8 @@ def normalise_crs(crs: str | None) -> str | None:
 
 def run_command(exe: str, images: str, output: str, **options: Any) -> list[str]:
     """``zedmap run IMAGES -o OUT --progress json [...]``. ``options``: the files ``gnss``,
-    ``camera``, ``markers`` and ``config``; the stages ``matcher``, ``ba``, ``depth`` and
+    ``camera``, ``markers``, ``gcp`` (ground control) and ``config``; ``check_points`` (marker
+    names of the ``gcp`` list kept out of the fit, comma-separated); the stages ``matcher``, ``ba``, ``depth`` and
     ``fuser``; ``width`` (pixels), ``dsm_cell`` (metres), ``crs``, ``depth_frames`` (left out
     for the default, ``middle``) and ``extra`` arguments; what is None is left out."""
     return _pipeline_command(exe, "run", images, output, **options)
@@ -79,6 +80,8 @@ def _pipeline_command(
     gnss: str | None = None,
     camera: str | None = None,
     markers: str | None = None,
+    gcp: str | None = None,
+    check_points: str | None = None,
     config: str | None = None,
     matcher: str | None = None,
     ba: str | None = None,
@@ -91,9 +94,13 @@ def _pipeline_command(
     extra: Sequence[str] = (),
 ) -> list[str]:
     cmd = [exe, sub, str(images), "-o", str(output), *PROGRESS]
-    for flag, value in (("--config", config), ("--gnss", gnss), ("--camera", camera), ("--markers", markers)):
+    for flag, value in (("--config", config), ("--gnss", gnss), ("--camera", camera), ("--markers", markers),
+                        ("--gcp", gcp)):
         if value:
             cmd += [flag, str(value)]
+    names = ",".join(n.strip() for n in (check_points or "").split(",") if n.strip())
+    if gcp and names:
+        cmd += ["--check-points", names]
     for flag, value in (("--matcher", matcher), ("--ba", ba), ("--depth", depth), ("--fuser", fuser)):
         if value:
             cmd += [flag, str(value)]

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..errors import ZedmapError
 from ..geometry import rotation_from_ypr
-from ..georef import GeorefObservation, Similarity, estimate_similarity
+from ..georef import ControlObservation, GeorefObservation, Similarity, estimate_similarity
 from ..matching import FeatureStore, match_window
 from ..model import Anchors, BAStats, CameraModel, Cluster, Frame, Pose, WindowResult
 from ..stages import BAProblem, BundleAdjuster, BundleParams, Matcher, MatcherParams
@@ -798,12 +798,16 @@ class WindowSolver:
             self.georef = sim
             self.georef_stats = stats
 
-    def final_georef(self) -> tuple[Similarity, dict]:
-        """Similarity model -> project frame from every adjusted frame (identity without GNSS)."""
+    def final_georef(
+        self, control: list[ControlObservation] | None = None, control_k: float = 4.0
+    ) -> tuple[Similarity, dict]:
+        """Similarity model -> project frame from every adjusted frame (identity without GNSS),
+        and from ground ``control`` points when given (see :func:`~zedmap_gis.georef.estimate_similarity`)."""
         obs = list(self.georef_obs.values())
         if sum(o.gnss_world is not None for o in obs) < 2:
             return Similarity(), {"status": "no GNSS: local frame"}
-        return estimate_similarity(obs, self.params.gnss_sigma_xy, self.params.gnss_sigma_z)
+        return estimate_similarity(obs, self.params.gnss_sigma_xy, self.params.gnss_sigma_z,
+                                   control=control, control_k=control_k)
 
     def _global_priors(
         self, frames: dict[int, Frame], log: list[WindowTracks]

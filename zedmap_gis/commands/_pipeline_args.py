@@ -32,6 +32,10 @@ STAGE_FLAGS = (
     ("--gnss", "input", "gnss", str, "GNSS CSV (image, lat, lon, alt[, yaw]) overriding EXIF"),
     ("--camera", "input", "camera", str, "camera JSON (fx, fy, cx, cy, k1, k2, p1, p2, k3 in pixels)"),
     ("--markers", "input", "markers", str, "marker observations (GCP-list format) for accuracy metrics"),
+    ("--gcp", "control", "gcp", str, "ground control points (GCP-list format): their surveyed coordinates "
+     "fix the final georeference together with GNSS"),
+    ("--check-points", "control", "check_points", lambda s: [x.strip() for x in s.split(",") if x.strip()],
+     "markers of the --gcp list kept out of the fit, comma-separated (checked instead)"),
 )
 
 
@@ -65,7 +69,7 @@ def config_from_args(args: argparse.Namespace, registry: Registry, source: str) 
     for flag, section, key, _typ, _help in STAGE_FLAGS:
         value = getattr(args, flag.lstrip("-").replace("-", "_"))
         if value is not None:
-            if key in ("gnss", "camera", "markers"):
+            if key in ("gnss", "camera", "markers", "gcp"):
                 value = str(Path(value).resolve())
             over.setdefault(section, {})[key] = value
     if args.no_gnss:

@@ -37,6 +37,10 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--strips", type=int, default=2, help="flight strips (default 2)")
     p.add_argument("--width", type=int, default=1024, help="frame width in pixels (default 1024)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated world")
+    p.add_argument("--control", type=int, default=0, metavar="N",
+                   help="use N of the simulated markers, spread over the area, as ground control points "
+                        "(control.gcp); the others stay check points for the marker distances (default 0: "
+                        "GNSS and gimbal attitudes alone, as in the paper)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a pipeline config value (as in zedmap run)")
     p.set_defaults(func=run)
@@ -46,7 +50,7 @@ def adjusted_centres(runner: Runner, truth: dict[str, Any]) -> tuple[np.ndarray,
     """Camera centres each window placed (bundle-adjusted or PnP-localized; anchors and
     fallback windows left out), georeferenced into the CRS (metres), next to the true
     centres ``truth[name]`` and the window's cluster id: arrays (N, 3), (N, 3), (N,)."""
-    georef, _ = runner._solver.final_georef() if runner._solver is not None else (None, {})
+    georef, _ = runner.final_georef()
     est, tru, cluster = [], [], []
     for w in runner.windows:
         if w.fallback:
@@ -59,6 +63,21 @@ def adjusted_centres(runner: Runner, truth: dict[str, Any]) -> tuple[np.ndarray,
             tru.append(np.asarray(truth[runner.frames[f].name]))
             cluster.append(w.cluster)
     return np.array(est).reshape(-1, 3), np.array(tru).reshape(-1, 3), np.array(cluster, dtype=int)
+
+
+def spread_markers(markers: dict[str, np.ndarray], n: int) -> list[str]:
+    """``n`` marker names spread over the area: the one farthest from the markers' centre,
+    then each time the one farthest (horizontally) from those chosen."""
+    names = sorted(markers)
+    if n >= len(names):
+        return names
+    xy = np.array([markers[k][:2] for k in names], dtype=float)
+    chosen = [int(np.argmax(np.linalg.norm(xy - xy.mean(0), axis=1)))]
+    while len(chosen) < n:
+        d = np.min(np.linalg.norm(xy[:, None] - xy[chosen][None], axis=2), axis=1)
+        d[chosen] = -1.0
+        chosen.append(int(np.argmax(d)))
+    return sorted(names[i] for i in chosen)
 
 
 def pose_accuracy(runner: Runner, truth: dict[str, Any]) -> dict[str, Any]:
@@ -87,6 +106,8 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
 
     if args.frames < 3:
         raise ZedmapError("demo: at least 3 frames are needed")
+    if args.control < 0 or args.control == 1 or args.control == 2:
+        raise ZedmapError("demo: --control needs 0 (none) or at least 3 markers")
     out = Path(args.output)
     t0 = time.monotonic()
     flight_dir = out / "flight"
@@ -104,6 +125,17 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         images=str(sim.images_dir), gnss=str(sim.gnss_csv) if sim.gnss_csv else None,
         camera=str(sim.camera_json), markers=str(sim.gcp_list),
     )
+    if args.control:
+        gcp = parse_gcp_list(sim.gcp_list)
+        refs = gcp.markers
+        seen = {k: sum(o.name == k for o in gcp.observations) for k in refs}
+        # As a surveyor would: control points among the markers seen in three images or more.
+        control = spread_markers({k: v for k, v in refs.items() if seen[k] >= 3}, args.control)
+        if len(control) >= len(refs):
+            raise ZedmapError(f"demo: --control {args.control} leaves no check point "
+                              f"(the flight has {len(refs)} markers)")
+        over.setdefault("control", {}).update(gcp=str(sim.gcp_list),
+                                               check_points=sorted(set(refs) - set(control)))
     cfg = load_config(registry, None, over)
     run_dir = out / "map"
     runner = Runner(cfg, registry, run_dir, progress=progress)
@@ -140,6 +172,7 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         result["gsd_m"] = sim.gsd
     poses_path = run_dir / "poses.json"
     if poses_path.exists():
+        # Markers used as ground control are left out (poses.json lists them).
         result["markers"] = evaluate_markers(parse_gcp_list(sim.gcp_list), read_poses(poses_path))
     write_json_atomic(out / "demo_accuracy.json", result)
 
@@ -178,6 +211,8 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         sep = result["markers"]["separations"]
         print(f"  marker distances horizontal {sep['mean_err_xy']:.3f} m ({sep['mean_rel_xy']:.2f} %), "
               f"vertical {sep['mean_err_z']:.3f} m ({sep['mean_rel_z']:.2f} %) over {sep['n_pairs']} pairs "
-              f"of {sep['n_markers']} markers")
+              f"of {sep['n_markers']} markers"
+              + (f" (check points; {len(result['markers']['control'])} more were ground control)"
+                 if result["markers"].get("control") else ""))
     print(f"  details          {out / 'demo_accuracy.json'}")
     return 0

@@ -315,6 +315,8 @@ def format_table(res: dict[str, Any]) -> str:
         s = m["separations"]
         lines.append(f"markers {m['gcp_list']}: {m['n_measured']} of {m['n_markers']} measured"
                      + (f" (unmeasured: {', '.join(m['unmeasured'])})" if m["unmeasured"] else ""))
+        if m.get("control"):
+            lines.append(f"  left out as the run's ground control: {', '.join(m['control'])}")
         lines.append(f"  {'pairs':<28} {s['n_pairs']:>14}")
         lines.append(f"  {'mean horizontal error':<28} {_f(s['mean_err_xy'], 3, ' m'):>14}  "
                      f"relative {_f(s['mean_rel_xy'], 3, ' %')} over {s['n_rel_xy']} pairs")

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from itertools import combinations
 from pathlib import Path
@@ -165,12 +166,14 @@ class PosedFrame:
 
 @dataclass
 class PoseSet:
-    """Final poses of a run (``OUT/poses.json``): CRS, frames by file name."""
+    """Final poses of a run (``OUT/poses.json``): CRS, frames by file name, and the
+    markers the run's georeference was fitted to (``control``, ground control points)."""
 
     crs: str | None
     frames: dict[str, PosedFrame]
     georeferenced: bool = True
     path: Path | None = None
+    control: list[str] = field(default_factory=list)
 
     def find(self, image: str) -> PosedFrame | None:
         """The frame of an image name (exact, then base name, then case-insensitive)."""
@@ -223,8 +226,12 @@ def pose_set_from_document(data: Any, path: Path | None = None) -> PoseSet:
         except (KeyError, TypeError, ValueError) as exc:
             raise ZedmapError(f"frame {k}: bad pose record ({type(exc).__name__}: {exc})", path) from None
         frames[name] = PosedFrame(name=name, pose=Pose(R=R, C=C), camera=cam, index=int(f.get("index", k)))
+    control = data.get("ground_control") or []
+    if not isinstance(control, list):
+        raise ZedmapError("'ground_control' must be a list of marker names", path)
     return PoseSet(crs=data.get("crs"), frames=frames,
-                   georeferenced=bool(data.get("georeferenced", data.get("crs") is not None)), path=path)
+                   georeferenced=bool(data.get("georeferenced", data.get("crs") is not None)), path=path,
+                   control=[str(c) for c in control])
 
 
 # --------------------------------------------------------------------------
@@ -396,14 +403,24 @@ def separation_errors(
     }
 
 
-def evaluate_markers(gcp: GcpList, poses: PoseSet, min_separation: float = 1.0) -> dict[str, Any]:
+def evaluate_markers(
+    gcp: GcpList, poses: PoseSet, min_separation: float = 1.0, control: Iterable[str] = ()
+) -> dict[str, Any]:
     """Triangulate the markers with the final poses and compute Eq. 4 (see the module docstring).
 
     Also reports the absolute error of the measured markers (estimate minus
     reference: mean vector, horizontal and vertical RMSE, metres), which
     includes the run's georeferencing offset that Eq. 4 cancels.
+    Markers named in ``control`` or in ``poses.control`` (ground control points
+    the run's georeference was fitted to, :mod:`zedmap_gis.control`) are
+    triangulated and listed with status ``"control"`` but left out of Eq. 4 and
+    of the absolute error, so that both measure independent check points only.
     """
     tri = triangulate_markers(gcp, poses)
+    used_control = sorted((set(control) | set(poses.control)) & set(tri))
+    for k in used_control:
+        if tri[k]["status"] == "measured":
+            tri[k]["status"] = "control"
     est = {k: np.asarray(v["estimate"]) for k, v in tri.items() if v["status"] == "measured"}
     ref = {k: np.asarray(v["reference"]) for k, v in tri.items()}
     sep = separation_errors(est, ref, min_separation)
@@ -424,7 +441,8 @@ def evaluate_markers(gcp: GcpList, poses: PoseSet, min_separation: float = 1.0) 
         "gcp_crs": gcp.crs,
         "n_markers": len(gcp.markers),
         "n_measured": len(est),
-        "unmeasured": sorted(k for k, v in tri.items() if v["status"] != "measured"),
+        "unmeasured": sorted(k for k, v in tri.items() if v["status"] == "unmeasured"),
+        "control": used_control,
         "markers": tri,
         "separations": sep,
         "absolute": absolute,

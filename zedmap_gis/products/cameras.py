@@ -57,13 +57,14 @@ def frame_status(frames: dict[int, Frame], windows: list[WindowResult], clusters
     return status
 
 
-def local_poses(windows: list[WindowResult], georef: Similarity) -> dict[int, Pose]:
+def local_poses(windows: list[WindowResult], georef: Similarity, fallback_poses: bool = True) -> dict[int, Pose]:
     """Each frame's pose in the local frame: from the latest window that adjusted it.
 
     A pose held fixed in a later window is the same pose. A cluster member
     outside the windows gets its PnP pose on the window's tie-points
     (``WindowResult.localized``); fallback (GNSS-only) poses are used only for
-    frames that neither.
+    frames that neither (never with ``fallback_poses=False``). With the identity
+    ``georef`` the poses stay in the model frame.
     """
     poses: dict[int, Pose] = {}
     fallback: dict[int, Pose] = {}
@@ -78,9 +79,30 @@ def local_poses(windows: list[WindowResult], georef: Similarity) -> dict[int, Po
                 poses[i] = pose
     for i, pose in localized.items():
         poses.setdefault(i, pose)
-    for i, pose in fallback.items():
-        poses.setdefault(i, pose)
+    if fallback_poses:
+        for i, pose in fallback.items():
+            poses.setdefault(i, pose)
     return {i: georef.apply_pose(p) for i, p in poses.items()}
+
+
+def window_cameras(frames: dict[int, Frame], windows: list[WindowResult]) -> dict[int, CameraModel]:
+    """Each frame's full-resolution camera: from the latest successful window that
+    adjusted it (refined intrinsics), else the frame's own camera."""
+    cams: dict[int, CameraModel] = {i: f.camera for i, f in frames.items() if f.camera is not None}
+    from_window: set[int] = set()
+    for w in windows:  # in cluster order: the latest window that adjusted a frame wins
+        if w.fallback or w.camera is None:
+            continue
+        for i in w.poses:
+            if i in w.fixed and i in from_window:
+                continue  # held fixed here: its pose (and camera) come from an earlier window
+            cam = w.camera
+            f = frames.get(i)
+            if f is not None and cam.width != f.width:
+                cam = cam.scaled_to_width(f.width)
+            cams[i] = cam
+            from_window.add(i)
+    return cams
 
 
 def _border_pixels(camera: CameraModel, per_side: int = 4) -> np.ndarray:

@@ -17,6 +17,7 @@ from qgis.core import (
     QgsProcessingParameterFile,
     QgsProcessingParameterFolderDestination,
     QgsProcessingParameterNumber,
+    QgsProcessingParameterString,
 )
 
 from .. import cli, commands
@@ -46,6 +47,8 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
     GNSS = "GNSS"
     CAMERA = "CAMERA"
     MARKERS = "MARKERS"
+    GCP = "GCP"
+    CHECK_POINTS = "CHECK_POINTS"
     WIDTH = "WIDTH"
     DSM_CELL = "DSM_CELL"
     DEPTH_FRAMES = "DEPTH_FRAMES"
@@ -80,6 +83,11 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
             "ortho are added to the project.",
             "GNSS, camera and marker files are optional: by default positions come from the images' EXIF. "
             "Output CRS: leave it unset for the UTM zone of the first GNSS fix.",
+            "Ground control points (optional, a gcp_list.txt with surveyed markers clicked in the images): "
+            "they fix the map's final position, scale and tilt together with GNSS, which alone leaves "
+            "metres of offset and a small tilt. Markers named under <i>Check points</i> (comma-separated) "
+            "are kept out of the fit; give the same file as the marker file to have the report measure "
+            "the check points (markers used as control are left out of the marker distances).",
             "Processing width: the width in pixels at which depth is computed. "
             "DSM cell size: metres, 0 for about twice the ground sampling distance.",
             "Depth maps per cluster (advanced): <i>middle</i> (the method's: one per cluster), <i>window</i> "
@@ -107,6 +115,12 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
         self.addParameter(QgsProcessingParameterFile(
             self.MARKERS, self.tr("Marker / GCP file (gcp_list.txt) for accuracy metrics"),
             fileFilter="GCP lists (*.txt);;All files (*)", optional=True))
+        self.addParameter(QgsProcessingParameterFile(
+            self.GCP, self.tr("Ground control points (gcp_list.txt): fix the georeference"),
+            fileFilter="GCP lists (*.txt);;All files (*)", optional=True))
+        self.addParameter(QgsProcessingParameterString(
+            self.CHECK_POINTS, self.tr("Check points: ground control markers kept out of the fit (comma-separated)"),
+            defaultValue="", optional=True))
         for param, stage, label in STAGE_PARAMS:
             options = b.options(stage)
             self.addParameter(QgsProcessingParameterEnum(
@@ -145,6 +159,8 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
             gnss=self.absolute(self.parameterAsFile(parameters, self.GNSS, context)) or None,
             camera=self.absolute(self.parameterAsFile(parameters, self.CAMERA, context)) or None,
             markers=self.absolute(self.parameterAsFile(parameters, self.MARKERS, context)) or None,
+            gcp=self.absolute(self.parameterAsFile(parameters, self.GCP, context)) or None,
+            check_points=self.parameterAsString(parameters, self.CHECK_POINTS, context) or None,
             config=self.absolute(self.parameterAsFile(parameters, self.CONFIG, context)) or None,
             matcher=stages["MATCHER"], ba=stages["BA"], depth=stages["DEPTH"], fuser=stages["FUSER"],
             width=self.parameterAsInt(parameters, self.WIDTH, context),

@@ -1,0 +1,224 @@
+"""Ground control points (``control.gcp``): the final similarity, the GCP-list checks,
+the config section, and a whole run on the simulator checked against its truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from zedmap_gis.cli import main
+from zedmap_gis.commands.demo import spread_markers
+from zedmap_gis.config import load_config
+from zedmap_gis.control import load_ground_control
+from zedmap_gis.errors import ConfigError, ZedmapError
+from zedmap_gis.georef import ControlObservation, GeorefObservation, estimate_similarity
+from zedmap_gis.metrics import parse_gcp_list, read_poses
+from zedmap_gis.plugins import load_registry
+
+
+# --------------------------------------------------------------------------
+# The similarity with control points
+# --------------------------------------------------------------------------
+def _scene(seed: int = 3, bad: float = 0.0):
+    """A model frame that is the world tilted by 0.4 deg, scaled 1.02 and shifted;
+    noisy GNSS at 12 camera centres, noisy nadir attitudes, and 5 exact control points
+    (the first one ``bad`` metres off in height)."""
+    rng = np.random.default_rng(seed)
+    R_true = Rotation.from_rotvec(np.radians([0.3, -0.25, 5.0])).as_matrix()
+    s_true, t_true = 1.02, np.array([3.0, -2.0, 1.5])
+
+    def to_model(w: np.ndarray) -> np.ndarray:
+        return (np.asarray(w) - t_true) @ R_true / s_true
+
+    centres = np.array([[x, y, 60.0] for x in (-40, -20, 0, 20, 40, 60) for y in (-15, 15)], float)
+    obs = []
+    for c in centres:
+        gnss = c + rng.normal(0, [2.0, 2.0, 3.0])
+        axis_w = np.array([0.0, 0.0, -1.0])
+        axis_prior = Rotation.from_rotvec(np.radians(rng.normal(0, 0.2, 3))).apply(axis_w)
+        obs.append(GeorefObservation(center_model=to_model(c), gnss_world=gnss,
+                                     axis_model=axis_w @ R_true, axis_prior=axis_prior,
+                                     axis_sigma=np.radians(0.5)))
+    gcp_w = np.array([[-45, -25, 2.0], [65, -22, 0.5], [60, 25, 4.0], [-40, 22, 1.0], [10, 0, 6.0]], float)
+    control = []
+    for k, w in enumerate(gcp_w):
+        surveyed = w + (np.array([0, 0, bad]) if k == 0 else 0.0)
+        control.append(ControlObservation(name=f"G{k}", model=to_model(w), world=surveyed,
+                                          sigma_xy=0.03, sigma_z=0.05))
+    check = np.array([[-20, 10, 3.0], [30, -10, 8.0], [50, 5, 0.0]], float)
+    return obs, control, (R_true, s_true, t_true), to_model, check
+
+
+def _tilt_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
+    """Angle (degrees) between the estimated and true vertical."""
+    z_est, z_true = R_est.T @ np.array([0, 0, 1.0]), R_true.T @ np.array([0, 0, 1.0])
+    return float(np.degrees(np.arccos(np.clip(z_est @ z_true, -1, 1))))
+
+
+def test_control_points_fix_the_tilt_that_gnss_and_attitudes_leave() -> None:
+    obs, control, (R_true, s_true, _), to_model, check = _scene()
+    sim0, st0 = estimate_similarity(obs, 2.0, 3.0)
+    sim1, st1 = estimate_similarity(obs, 2.0, 3.0, control=control)
+    err0 = np.abs(sim0.apply(to_model(check)) - check)
+    err1 = np.abs(sim1.apply(to_model(check)) - check)
+    # GNSS + attitudes: metres off (GNSS noise) and a tilt of several hundredths of a degree.
+    assert err0.max() > 0.3
+    # With five exact control points the check points land within centimetres.
+    assert err1.max() < 0.02, err1
+    assert _tilt_deg(sim1.R, R_true) < 0.01 < _tilt_deg(sim0.R, R_true)
+    assert abs(sim1.s - s_true) < 1e-3
+    c = st1["control"]
+    assert c["points"] == 5 and c["used"] == 5
+    assert c["rmse_z_m"] < 0.01 and c["rmse_xy_m"] < 0.01
+    assert set(c["residuals"]) == {f"G{k}" for k in range(5)}
+    assert "control" not in st0
+
+
+def test_a_wrongly_surveyed_control_point_is_rejected_and_reported() -> None:
+    obs, control, _, to_model, check = _scene(bad=1.0)
+    sim, st = estimate_similarity(obs, 2.0, 3.0, control=control, control_k=4.0)
+    c = st["control"]
+    assert c["used"] == 4
+    assert c["residuals"]["G0"]["used"] is False
+    assert abs(c["residuals"]["G0"]["dz"] + 1.0) < 0.05  # the fit of the others puts it 1 m below its survey
+    assert np.abs(sim.apply(to_model(check)) - check).max() < 0.03
+    # Without rejection (a huge threshold) the wrong height tilts the map.
+    sim_all, st_all = estimate_similarity(obs, 2.0, 3.0, control=control, control_k=1e9)
+    assert st_all["control"]["used"] == 5
+    assert np.abs(sim_all.apply(to_model(check)) - check).max() > 0.1
+
+
+def test_three_control_points_are_never_rejected_below_three() -> None:
+    obs, control, *_ = _scene(bad=1.0)
+    _, st = estimate_similarity(obs, 2.0, 3.0, control=control[:3], control_k=0.1)
+    assert st["control"]["used"] == 3
+
+
+# --------------------------------------------------------------------------
+# GCP list and config
+# --------------------------------------------------------------------------
+GCP_TEXT = """EPSG:32633
+533000.0 5212000.0 350.0 100 200 a.jpg G1
+533000.0 5212000.0 350.0 110 210 b.jpg G1
+533050.0 5212020.0 352.0 300 400 a.jpg G2
+533080.0 5212060.0 351.0 500 100 b.jpg G3
+"""
+
+
+def test_load_ground_control_checks_the_check_points(tmp_path: Path) -> None:
+    p = tmp_path / "gcp.txt"
+    p.write_text(GCP_TEXT)
+    gc = load_ground_control(p, ["G2"])
+    assert gc.control_names == ["G1", "G3"]
+    with pytest.raises(ZedmapError, match=r"gcp\.txt.*check point\(s\) G9 not in the GCP list"):
+        load_ground_control(p, ["G9"])
+    with pytest.raises(ZedmapError, match="none is left for control"):
+        load_ground_control(p, ["G1", "G2", "G3"])
+    with pytest.raises(ZedmapError, match="GCP list not found"):
+        load_ground_control(tmp_path / "missing.txt")
+
+
+def test_control_config_section(tmp_path: Path) -> None:
+    reg = load_registry()
+    (tmp_path / "gcp.txt").write_text(GCP_TEXT)
+    cfg_file = tmp_path / "run.toml"
+    cfg_file.write_text('[control]\ngcp = "gcp.txt"\ncheck_points = ["G2"]\nsigma_z = 0.1\n')
+    cfg = load_config(reg, cfg_file)
+    assert Path(cfg.control.gcp) == (tmp_path / "gcp.txt").resolve()
+    assert cfg.control.check_points == ["G2"] and cfg.control.sigma_z == 0.1
+    assert cfg.to_dict()["control"]["check_points"] == ["G2"]
+    assert load_config(reg).control.gcp is None
+    with pytest.raises(ConfigError, match="must be positive"):
+        load_config(reg, None, {"control": {"sigma_xy": 0.0}})
+    with pytest.raises(ConfigError, match="control"):
+        load_config(reg, None, {"control": {"gcps": "x.txt"}})
+
+
+def test_cli_names_a_bad_check_point_and_exits(tmp_path: Path, sim_flight, capsys) -> None:
+    rc = main(["run", str(sim_flight.images_dir), "-o", str(tmp_path / "out"), "--progress", "none",
+               "--gnss", str(sim_flight.gnss_csv), "--camera", str(sim_flight.camera_json),
+               "--gcp", str(sim_flight.gcp_list), "--check-points", "NOPE"])
+    assert rc != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert any("gcp_list.txt" in line and "NOPE" in line for line in err), err
+
+
+def test_ground_control_without_gnss_is_an_error(tmp_path: Path, sim_flight, capsys) -> None:
+    rc = main(["run", str(sim_flight.images_dir), "-o", str(tmp_path / "out"), "--progress", "none",
+               "--no-gnss", "--gcp", str(sim_flight.gcp_list)])
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert "gcp_list.txt" in err and "needs GNSS" in err
+
+
+# --------------------------------------------------------------------------
+# A whole run on the simulator
+# --------------------------------------------------------------------------
+def _centre_errors(run_dir: Path, sim) -> np.ndarray:
+    poses = read_poses(run_dir)
+    return np.array([poses.frames[n].pose.C - sim.poses[n].C for n in poses.frames if n in sim.poses])
+
+
+@pytest.fixture(scope="module")
+def control_run(sim_flight, tmp_path_factory):
+    """The shared simulated flight mapped with 4 spread markers as ground control (CLI)."""
+    sim = sim_flight
+    gcp = parse_gcp_list(sim.gcp_list)
+    seen = {k: sum(o.name == k for o in gcp.observations) for k in gcp.markers}
+    control = spread_markers({k: v for k, v in gcp.markers.items() if seen[k] >= 3}, 4)
+    checks = sorted(set(gcp.markers) - set(control))
+    out = tmp_path_factory.mktemp("control_run")
+    rc = main(["run", str(sim.images_dir), "-o", str(out), "--progress", "none", "-q",
+               "--gnss", str(sim.gnss_csv), "--camera", str(sim.camera_json), "--markers", str(sim.gcp_list),
+               "--gcp", str(sim.gcp_list), "--check-points", ",".join(checks)])
+    assert rc == 0
+    return out, control, checks
+
+
+def test_ground_control_run_is_accurate_in_absolute_terms(control_run, sim_flight) -> None:
+    out, control, checks = control_run
+    report = json.loads((out / "report.json").read_text())
+    gc = report["run"]["georef"]["control"]
+    assert gc["used"] >= 3 and set(gc["names"]) <= set(control)
+    assert gc["check_points"] == checks
+    assert gc["rmse_z_m"] < 0.05
+    # Camera centres: GNSS alone leaves them metres off the truth (2 m / 3 m noise); the
+    # control points bring them to a few centimetres.
+    err = _centre_errors(out, sim_flight)
+    assert len(err) >= 12
+    assert np.sqrt(np.mean(np.sum(err[:, :2] ** 2, axis=1))) < 0.05
+    assert np.sqrt(np.mean(err[:, 2] ** 2)) < 0.05
+    # Eq. 4 over the check points only: independent of the fit.
+    m = report["quality"]["markers"]
+    assert m["control"] == sorted(gc["names"])
+    assert all(m["markers"][k]["status"] == "control" for k in gc["names"])
+    measured = [k for k, v in m["markers"].items() if v["status"] == "measured"]
+    assert measured and set(measured) <= set(checks)
+    assert m["separations"]["n_markers"] == len(measured)
+    assert m["absolute"]["rmse_z"] < 0.03
+    assert m["separations"]["mean_err_z"] < 0.02
+    # The issue's target for Eq. 4 (0.5 % vertically, 1 % horizontally), on check points.
+    assert m["separations"]["mean_rel_z"] < 0.5
+    assert m["separations"]["mean_rel_xy"] < 1.0
+    html = (out / "report.html").read_text()
+    assert "Ground control" in html and "ground control points (left out of Eq. 4)" in html
+    used = json.loads((out / "used_config.json").read_text())
+    assert used["control"]["check_points"] == checks
+
+
+def test_evaluate_leaves_the_run_s_control_points_out(control_run, sim_flight, capsys) -> None:
+    out, _, checks = control_run
+    names = json.loads((out / "poses.json").read_text())["ground_control"]
+    assert len(names) >= 3
+    rc = main(["evaluate", str(out / "dsm.tif"), "--markers", str(sim_flight.gcp_list), "--run", str(out), "--json"])
+    assert rc == 0
+    m = json.loads(capsys.readouterr().out)["markers"]
+    assert m["control"] == names
+    assert not set(names) & {k for k, v in m["markers"].items() if v["status"] == "measured"}
+    assert m["separations"]["n_markers"] == m["n_measured"] <= len(checks)
+    assert main(["evaluate", str(out / "dsm.tif"), "--markers", str(sim_flight.gcp_list), "--run", str(out)]) == 0
+    assert "ground control" in capsys.readouterr().out
