@@ -147,12 +147,37 @@ def test_cli_names_a_bad_check_point_and_exits(tmp_path: Path, sim_flight, capsy
     assert any("gcp_list.txt" in line and "NOPE" in line for line in err), err
 
 
-def test_ground_control_without_gnss_is_an_error(tmp_path: Path, sim_flight, capsys) -> None:
-    rc = main(["run", str(sim_flight.images_dir), "-o", str(tmp_path / "out"), "--progress", "none",
-               "--no-gnss", "--gcp", str(sim_flight.gcp_list)])
-    assert rc != 0
-    err = capsys.readouterr().err
-    assert "gcp_list.txt" in err and "needs GNSS" in err
+def test_a_flight_without_gnss_is_georeferenced_by_its_control_points(tmp_path: Path, sim_flight) -> None:
+    """``--no-gnss``: fixed triples in a local frame of arbitrary scale; five control points
+    put it into the GCP list's CRS. The chain is one rigid block (the first window's
+    levelling is a rotation, not a reflection), so one similarity places every camera."""
+    sim = sim_flight
+    gcp = parse_gcp_list(sim.gcp_list)
+    seen = {k: sum(o.name == k for o in gcp.observations) for k in gcp.markers}
+    control = spread_markers({k: v for k, v in gcp.markers.items() if seen[k] >= 3}, 5)
+    checks = sorted(set(gcp.markers) - set(control))
+    out = tmp_path / "out"
+    rc = main(["run", str(sim.images_dir), "-o", str(out), "--progress", "none", "-q", "--no-gnss",
+               "--camera", str(sim.camera_json), "--markers", str(sim.gcp_list),
+               "--gcp", str(sim.gcp_list), "--check-points", ",".join(checks)])
+    assert rc == 0
+    poses = json.loads((out / "poses.json").read_text())
+    assert poses["georeferenced"] and poses["crs"] == "EPSG:32633" and poses["metric"]
+    assert all(np.linalg.det(np.array(f["R"])) > 0.99 for f in poses["frames"])
+    err = _centre_errors(out, sim)
+    assert len(err) >= 12
+    assert np.sqrt(np.mean(np.sum(err ** 2, axis=1))) < 0.10
+    report = json.loads((out / "report.json").read_text())
+    assert report["run"]["georef"]["control"]["used"] >= 4
+    m = report["quality"]["markers"]
+    assert m["n_measured"] >= 3 and m["absolute"]["rmse_z"] < 0.05 and m["absolute"]["rmse_xy"] < 0.05
+    # The DSM lands on the true DSM without any alignment.
+    from zedmap_gis.io import read_raster
+    from zedmap_gis.metrics import compare_dsm
+
+    res = compare_dsm(read_raster(out / "dsm.tif"), read_raster(sim.dsm), align="none")
+    assert res["n_both_in_area"] > 10000
+    assert res["raw"]["nmad"] < 0.15 and abs(res["raw"]["median"]) < 0.05, res["raw"]
 
 
 # --------------------------------------------------------------------------

@@ -90,15 +90,16 @@ def estimate_similarity(
     sigmas) removed iteratively, and control points beyond ``control_k`` sigmas
     (the norm of the residual vector in sigmas) rejected one at a time, the worst
     first, while at least three remain.
-    Returns the similarity and statistics (residuals in metres, count used; with
-    control, ``control`` lists each point's residual and whether it was used).
+    Three or more control points suffice without GNSS. Returns the similarity and
+    statistics (residuals in metres, count used; with control, ``control`` lists
+    each point's residual and whether it was used).
     """
     control = list(control or [])
     with_gnss = [o for o in obs if o.gnss_world is not None]
-    if len(with_gnss) < 2:
+    if len(with_gnss) < 2 and len(control) < 3:
         return Similarity(), {"frames": len(with_gnss), "status": "too few GNSS fixes"}
-    C = np.array([o.center_model for o in with_gnss])
-    G = np.array([o.gnss_world for o in with_gnss])
+    C = np.array([o.center_model for o in with_gnss], dtype=float).reshape(-1, 3)
+    G = np.array([o.gnss_world for o in with_gnss], dtype=float).reshape(-1, 3)
     axes = [(o.axis_model, o.axis_prior, o.axis_sigma) for o in obs if o.axis_prior is not None]
     M = np.array([c.model for c in control], dtype=float).reshape(-1, 3)
     W = np.array([c.world for c in control], dtype=float).reshape(-1, 3)
@@ -146,7 +147,7 @@ def estimate_similarity(
         res = (s * C @ R.T + x[4:7] - G) / sig
         norm = np.linalg.norm(res, axis=1) / np.sqrt(3)
         new_use = norm < robust_k
-        if new_use.sum() < max(2, len(C) // 2) or np.array_equal(new_use, use):
+        if not len(C) or new_use.sum() < max(2, len(C) // 2) or np.array_equal(new_use, use):
             break
         use = new_use
     while use_c.sum() > 3:
@@ -165,8 +166,8 @@ def estimate_similarity(
     stats = {
         "frames": len(C),
         "used": int(use.sum()),
-        "rmse_xy_m": float(np.sqrt(np.mean((resid[use, :2] ** 2).sum(1)))),
-        "rmse_z_m": float(np.sqrt(np.mean(resid[use, 2] ** 2))),
+        "rmse_xy_m": float(np.sqrt(np.mean((resid[use, :2] ** 2).sum(1)))) if use.any() else None,
+        "rmse_z_m": float(np.sqrt(np.mean(resid[use, 2] ** 2))) if use.any() else None,
         "axis_priors": len(axes),
         "status": "ok",
         **sim.to_dict(),

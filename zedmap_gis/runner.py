@@ -179,8 +179,6 @@ class Runner:
         if ctl.gcp:
             from .control import load_ground_control
 
-            if not inp.use_gnss:
-                raise ZedmapError("ground control (control.gcp) needs GNSS, but input.use_gnss is false", ctl.gcp)
             self.control = load_ground_control(ctl.gcp, ctl.check_points, ctl.sigma_xy, ctl.sigma_z)
         self._georef: tuple[Similarity, dict[str, Any]] | None = None
         self.frames: dict[int, Frame] = {}
@@ -787,21 +785,26 @@ class Runner:
         from .georef import Similarity
         from .products.cameras import local_poses, window_cameras
 
-        control, records = None, None
+        control, records, project = None, None, self.local_frame
         if self.control is not None:
             try:
-                if self.local_frame is None:
-                    raise ZedmapError("ground control needs a georeferenced run: no frame was placed",
-                                      self.control.gcp.path)
+                if project is None:
+                    raise ZedmapError("ground control: no frame was placed", self.control.gcp.path)
+                if not project.georeferenced:
+                    project = self._control_frame()
                 self._solver.localize_pending()
                 control, records = control_observations(
                     self.control, local_poses(self.windows, Similarity(), fallback_poses=False),
-                    window_cameras(self.frames, self.windows), self.frames, self.local_frame,
+                    window_cameras(self.frames, self.windows), self.frames, project,
                 )
             except ZedmapError as exc:
                 self.log.warning(f"ground control not used: {exc}")
                 records = {"status": "error", "message": str(exc)}
         georef, stats = self._solver.final_georef(control, self.config.control.reject_k)
+        if project is not self.local_frame and stats.get("status") == "ok" and self._finished:
+            # A flight without GNSS, georeferenced by its control points alone.
+            self.local_frame = project
+            self.log("project_frame", source="ground control", **project.to_dict())
         if self.control is not None:
             summary: dict[str, Any] = dict(stats.pop("control", None) or {"points": 0, "used": 0})
             summary.update(gcp=str(self.control.gcp.path), check_points=sorted(self.control.check_points))
@@ -825,6 +828,30 @@ class Runner:
         if self._finished:  # the windows do not change any more
             self._georef = (georef, stats)
         return georef, stats
+
+    def _control_frame(self) -> LocalFrame:
+        """The project frame of a flight without GNSS, from its ground control points: the
+        configured CRS (``input.crs``), else the GCP list's own when it is projected, else
+        the UTM zone of its first marker; the origin rounded near the markers' mean."""
+        from pyproj import CRS, Transformer
+
+        gcp = self.control.gcp
+        own = CRS.from_user_input(gcp.crs)
+        name = self.config.input.crs
+        try:
+            if name in ("auto", "", None) and own.is_projected:
+                crs = resolve_crs(gcp.crs)
+            elif name in ("auto", "", None):
+                x, y, _ = next(iter(gcp.markers.values()))
+                lon, lat = Transformer.from_crs(own, "EPSG:4326", always_xy=True).transform(x, y)
+                crs = resolve_crs("auto", lat, lon)
+            else:
+                crs = resolve_crs(name)
+        except ZedmapError as exc:
+            raise ZedmapError(f"ground control: {exc}", gcp.path) from None
+        xyz = np.array(list(gcp.to_crs(crs_string(crs)).values()), dtype=float).mean(axis=0)
+        origin = np.array([round(xyz[0], -2), round(xyz[1], -2), round(xyz[2])])
+        return LocalFrame(crs=crs_string(crs), origin=origin, georeferenced=True, metric=True)
 
     def _write_products(self) -> dict[str, str]:
         written: dict[str, str] = {}

@@ -759,9 +759,9 @@ class WindowSolver:
             z_new = axis
             y_new = top - np.dot(top, z_new) * z_new
             y_new /= np.linalg.norm(y_new)
-            x_new = np.cross(y_new, z_new)
+            x_new = np.cross(z_new, y_new)  # east = down x north
             B = np.vstack([x_new, y_new, z_new])  # rows: model directions of world east, north, down
-            Rw = np.diag([1.0, 1.0, -1.0]) @ B  # model -> world (x east, y north, z up)
+            Rw = np.diag([1.0, 1.0, -1.0]) @ B  # model -> world (x east, y north, z up): a rotation
             finite = np.isfinite(points[:, 0])
             depth = np.median((points[finite] - poses[ids[0]].C) @ axis) if finite.any() else 1.0
             s = 1.0
@@ -801,10 +801,11 @@ class WindowSolver:
     def final_georef(
         self, control: list[ControlObservation] | None = None, control_k: float = 4.0
     ) -> tuple[Similarity, dict]:
-        """Similarity model -> project frame from every adjusted frame (identity without GNSS),
-        and from ground ``control`` points when given (see :func:`~zedmap_gis.georef.estimate_similarity`)."""
+        """Similarity model -> project frame from every adjusted frame's GNSS fix and attitude,
+        and from ground ``control`` points when given (identity without GNSS, unless three or
+        more control points are given; see :func:`~zedmap_gis.georef.estimate_similarity`)."""
         obs = list(self.georef_obs.values())
-        if sum(o.gnss_world is not None for o in obs) < 2:
+        if sum(o.gnss_world is not None for o in obs) < 2 and len(control or []) < 3:
             return Similarity(), {"status": "no GNSS: local frame"}
         return estimate_similarity(obs, self.params.gnss_sigma_xy, self.params.gnss_sigma_z,
                                    control=control, control_k=control_k)
