@@ -400,6 +400,9 @@ def test_html_report_from_evaluate_json() -> None:
     for text in ("50.00 %", "1.250 m", "0.125 m", "90.00 %", "g&lt;1&gt;.txt", "<td>A</td>", "0.400"):
         assert text in page, text
     assert "n/a" in report_html.markers_report({"markers": res["markers"]})  # pair fields not given
+    assert "ground control" not in page
+    with_control = report_html.markers_report({"markers": {**res["markers"], "control": ["G1", "G<2>"]}})
+    assert "left out as the run's ground control points: G1, G&lt;2&gt;" in with_control
 
 
 # --------------------------------------------------------------------------

@@ -120,12 +120,15 @@ def markers_section(m: Mapping[str, Any]) -> str:
           d.get("reprojection_px")) for name, d in sorted((m.get("markers") or {}).items())],
     )
     unmeasured = ", ".join(m.get("unmeasured") or []) or "none"
+    control = ", ".join(m.get("control") or [])
+    control_note = (f"<p class=\"note\">left out as the run's ground control points: {html.escape(control)}</p>"
+                    if control else "")
     warnings = "".join(f"<p class=\"note\">warning: {html.escape(str(w))}</p>" for w in m.get("warnings") or [])
     note = f"<p class=\"note\">{html.escape(str(s.get('note')))}</p>" if s.get("note") else ""
     return (
         f"<h2>Marker distances</h2>\n<p>{html.escape(str(m.get('gcp_list')))}: {m.get('n_measured')} of "
         f"{m.get('n_markers')} markers measured (unmeasured: {html.escape(unmeasured)}), "
-        f"{s.get('n_pairs')} pairs.</p>\n{summary}\n{note}{warnings}\n<h2>Pairs</h2>\n{pairs}\n"
+        f"{s.get('n_pairs')} pairs.</p>\n{summary}\n{note}{control_note}{warnings}\n<h2>Pairs</h2>\n{pairs}\n"
         f"<h2>Markers</h2>\n{per_marker}"
     )
 
