@@ -233,6 +233,22 @@ def test_ground_control_run_is_accurate_in_absolute_terms(control_run, sim_fligh
     assert "Ground control" in html and "ground control points (left out of Eq. 4)" in html
     used = json.loads((out / "used_config.json").read_text())
     assert used["control"]["check_points"] == checks
+    # markers.geojson: every marker at its surveyed place (WGS84), with its role and errors.
+    layer = json.loads((out / "markers.geojson").read_text())
+    feats = {f["properties"]["name"]: f for f in layer["features"]}
+    assert set(feats) == set(control) | set(checks)
+    gcp = parse_gcp_list(sim_flight.gcp_list)
+    for name, f in feats.items():
+        p = f["properties"]
+        assert p["role"] in ("control", "check", "unmeasured", "rejected control")
+        assert p["x"] == pytest.approx(gcp.markers[name][0]) and p["y"] == pytest.approx(gcp.markers[name][1])
+        lon, lat = f["geometry"]["coordinates"]
+        assert 14.0 < lon < 16.0 and 46.0 < lat < 48.0  # the simulator's scene (UTM 33N)
+    roles = {n: f["properties"]["role"] for n, f in feats.items()}
+    assert sorted(n for n, r in roles.items() if r == "control") == sorted(gc["names"])
+    assert sorted(n for n, r in roles.items() if r == "check") == sorted(measured)
+    for n in gc["names"] + measured:
+        assert abs(feats[n]["properties"]["dz"]) < 0.05 and feats[n]["properties"]["n_views"] >= 2
 
 
 def test_evaluate_leaves_the_run_s_control_points_out(control_run, sim_flight, capsys) -> None:

@@ -620,6 +620,9 @@ def test_qgis_reconstruct_produces_valid_rasters(qgis_env: dict, recon: dict) ->
     assert dsm["valid"] and ortho["valid"]
     assert dsm["crs"] == OUTPUT_CRS and ortho["crs"] == OUTPUT_CRS
     assert dsm["bands"] == 1 and ortho["bands"] >= 3 and dsm["width"] > 10 and dsm["height"] > 10
+    # the markers given for accuracy metrics come back as a point layer (check points and errors)
+    layer = json.loads(Path(r["MARKERS_LAYER"]).read_text())
+    assert layer["features"] and {f["properties"]["role"] for f in layer["features"]} <= {"check", "unmeasured"}
     # the command line is echoed, with the CRS and the stage choices
     info = recon["log"]["info"]
     cmd = next(line for line in info if line.startswith(ZEDMAP + " run "))

@@ -1,9 +1,17 @@
-"""``geojson``: ``cameras.geojson`` (centres + footprints, per-frame status) and ``clusters.geojson``.
+"""``geojson``: ``cameras.geojson`` (centres + footprints, per-frame status), ``clusters.geojson``
+and, when the run has ground control points or markers, ``markers.geojson``.
 
 Georeferenced runs write WGS84 longitude/latitude (RFC 7946) with projected
 coordinates as properties; local runs write local metres (see
 :mod:`zedmap_gis.io.geojson`). Camera features also say whether the frame
 got a depth map and of which cluster it is the middle frame.
+
+``markers.geojson``: one point per marker of the ground-control list
+(``control.gcp``) and of the markers list (``input.markers``), at its
+surveyed position, with its ``role`` (``control``, ``rejected control``,
+``check`` or ``unmeasured``), its views and ``dx`` / ``dy`` / ``dz``
+(metres): for control points their residual after the georeferencing fit,
+for check points the triangulated position minus the surveyed one.
 """
 
 from __future__ import annotations
@@ -11,9 +19,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from zedmap_gis.errors import ZedmapError
 from zedmap_gis.hookspecs import hookimpl
 from zedmap_gis.io.atomic import write_json_atomic
-from zedmap_gis.io.geojson import cameras_features, write_clusters_geojson
+from zedmap_gis.io.geojson import cameras_features, write_clusters_geojson, write_markers_geojson
 from zedmap_gis.model import Products
 from zedmap_gis.stages import Implementation, WriterParams
 
@@ -23,6 +32,40 @@ class GeojsonWriter:
 
     def __init__(self, params: WriterParams, context: Any = None) -> None:
         self.params = params
+        self.context = context
+
+    def _markers(self, products: Products) -> dict[str, dict[str, Any]]:
+        """Every marker of the control and markers lists with its role and errors (metres)."""
+        out: dict[str, dict[str, Any]] = {}
+        control = (products.report.get("georef") or {}).get("control") or {}
+        crs = products.frame.crs if products.frame.georeferenced else None
+        if control.get("gcp") and control.get("markers"):
+            from zedmap_gis.metrics import parse_gcp_list
+
+            ref = parse_gcp_list(control["gcp"]).to_crs(crs)
+            for name, rec in control["markers"].items():
+                role = {"control": "control", "rejected": "rejected control"}.get(rec.get("status"), "unmeasured")
+                out[name] = {"reference": ref[name].tolist(), "role": role, "n_views": rec.get("n_views"),
+                             "dx": rec.get("dx"), "dy": rec.get("dy"), "dz": rec.get("dz"),
+                             "reprojection_px": rec.get("reprojection_px"), "note": rec.get("reason")}
+        cfg = getattr(self.context, "config", None) or {}
+        path = (cfg.get("input") or {}).get("markers")
+        if path and products.frame.georeferenced:  # else the markers' coordinates are not the run's
+            from zedmap_gis.metrics import evaluate_markers, parse_gcp_list
+            from zedmap_gis.metrics.markers import pose_set_from_document
+
+            from .poses import poses_document
+
+            ev = evaluate_markers(parse_gcp_list(path), pose_set_from_document(poses_document(products)))
+            for name, rec in ev["markers"].items():
+                if rec["status"] == "control" and name in out:
+                    continue  # its fit residual is already there
+                err = rec.get("error") or [None, None, None]
+                out[name] = {"reference": rec["reference"],
+                             "role": {"measured": "check"}.get(rec["status"], rec["status"]),
+                             "n_views": rec.get("n_views"), "dx": err[0], "dy": err[1], "dz": err[2],
+                             "reprojection_px": rec.get("reprojection_px"), "note": rec.get("reason")}
+        return out
 
     def write(self, products: Products, out_dir: Path) -> list[Path]:
         """Write ``cameras.geojson`` and ``clusters.geojson`` (nothing for previews); returns the paths."""
@@ -62,7 +105,17 @@ class GeojsonWriter:
         }
         cams = write_json_atomic(out_dir / "cameras.geojson", collection)
         clus = write_clusters_geojson(out_dir / "clusters.geojson", products.clusters, frames, frame)
-        return [cams, clus]
+        written = [cams, clus]
+        try:
+            markers = self._markers(products)
+        except ZedmapError as exc:  # a bad markers file is reported by the report writer too
+            log = getattr(self.context, "log", None)
+            if log is not None:
+                log("markers_layer_failed", level="warning", message=f"markers.geojson not written: {exc}")
+            markers = {}
+        if markers:
+            written.append(write_markers_geojson(out_dir / "markers.geojson", markers, frame))
+        return written
 
 
 @hookimpl
@@ -72,6 +125,7 @@ def zedmap_gis_writers() -> list[Implementation]:
             name="geojson",
             stage="writer",
             factory=GeojsonWriter,
-            summary="cameras.geojson (centres, footprints, per-frame status) and clusters.geojson.",
+            summary="cameras.geojson (centres, footprints, per-frame status), clusters.geojson, and "
+                    "markers.geojson (control and check points with their errors) when markers are given.",
         )
     ]

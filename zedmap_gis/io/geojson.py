@@ -124,6 +124,30 @@ def cameras_features(
     return feats
 
 
+def markers_features(markers: dict[str, dict[str, Any]], local_frame: LocalFrame | None) -> list[dict[str, Any]]:
+    """One point feature per marker at its reference position (``reference``: x, y, z in the
+    project CRS, metres), with the record's other scalar fields as properties (role,
+    views, ``dx``/``dy``/``dz`` estimate minus reference in metres, reprojection pixels)."""
+    feats = []
+    origin = local_frame.origin if local_frame is not None else np.zeros(3)
+    for name in sorted(markers):
+        rec = markers[name]
+        ref = np.asarray(rec["reference"], dtype=float)
+        local = ref - origin
+        props: dict[str, Any] = {"name": name, "x": float(ref[0]), "y": float(ref[1]), "z": float(ref[2]),
+                                 "project_crs": local_frame.crs if local_frame else None}
+        props.update({k: v for k, v in rec.items()
+                      if k != "reference" and (v is None or isinstance(v, (str, int, float, bool)))})
+        feats.append({"type": "Feature", "properties": props,
+                      "geometry": mapping(_to_output(Point(local[0], local[1]), local_frame))})
+    return feats
+
+
+def write_markers_geojson(path: Path, markers: dict[str, dict[str, Any]], local_frame: LocalFrame | None) -> Path:
+    """Write ``markers.geojson`` (see :func:`markers_features`), atomically."""
+    return write_json_atomic(path, _collection(markers_features(markers, local_frame), "markers", local_frame))
+
+
 def write_cameras_geojson(
     path: Path,
     frames: dict[int, Frame],

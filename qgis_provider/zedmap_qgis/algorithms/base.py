@@ -67,10 +67,12 @@ class ZedmapAlgorithm(QgsProcessingAlgorithm):
         return path
 
     @staticmethod
-    def load_on_completion(context: QgsProcessingContext, path: str, name: str, output: str) -> None:
-        """Add the raster to the project when the algorithm ends (GUI); harmless under qgis_process."""
-        details = QgsProcessingContext.LayerDetails(name, context.project(), output,
-                                                    QgsProcessingUtils.LayerHint.Raster)
+    def load_on_completion(context: QgsProcessingContext, path: str, name: str, output: str,
+                           vector: bool = False) -> None:
+        """Add the raster (or, with ``vector``, the vector layer) to the project when the algorithm
+        ends (GUI); harmless under qgis_process."""
+        hint = QgsProcessingUtils.LayerHint.Vector if vector else QgsProcessingUtils.LayerHint.Raster
+        details = QgsProcessingContext.LayerDetails(name, context.project(), output, hint)
         context.addLayerToLoadOnCompletion(path, details)
 
     @staticmethod

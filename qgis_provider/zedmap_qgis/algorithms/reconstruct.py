@@ -11,6 +11,7 @@ from qgis.core import (
     QgsProcessingOutputFile,
     QgsProcessingOutputHtml,
     QgsProcessingOutputRasterLayer,
+    QgsProcessingOutputVectorLayer,
     QgsProcessingParameterCrs,
     QgsProcessingParameterDefinition,
     QgsProcessingParameterEnum,
@@ -60,6 +61,7 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
     ORTHO = "ORTHO"
     POINTS = "POINTS"
     REPORT = "REPORT"
+    MARKERS_LAYER = "MARKERS_LAYER"
 
     GROUP = "Reconstruction"
     GROUP_ID = "reconstruction"
@@ -148,6 +150,8 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
         self.addOutput(QgsProcessingOutputRasterLayer(self.ORTHO, self.tr("True ortho")))
         self.addOutput(QgsProcessingOutputFile(self.POINTS, self.tr("Point cloud (LAZ)")))
         self.addOutput(QgsProcessingOutputHtml(self.REPORT, self.tr("Report (HTML)")))
+        self.addOutput(QgsProcessingOutputVectorLayer(
+            self.MARKERS_LAYER, self.tr("Control and check points (markers.geojson, when markers are given)")))
 
     def pipeline_options(self, parameters: dict, context: Any) -> dict[str, Any]:
         """The keyword arguments of :func:`commands.run_command` (and ``watch_command``) that the
@@ -203,4 +207,9 @@ class ReconstructAlgorithm(ZedmapAlgorithm):
             self.load_on_completion(context, results[self.DSM], "ZeD-MAP DSM", self.DSM)
         if results[self.ORTHO]:
             self.load_on_completion(context, results[self.ORTHO], "ZeD-MAP true ortho", self.ORTHO)
+        markers = os.path.join(out, "markers.geojson")
+        results[self.MARKERS_LAYER] = markers if os.path.isfile(markers) else None
+        if results[self.MARKERS_LAYER]:
+            self.load_on_completion(context, markers, "ZeD-MAP control and check points", self.MARKERS_LAYER,
+                                    vector=True)
         return results
