@@ -496,6 +496,32 @@ def test_markers_with_exact_poses_and_scale_error(sim):
         assert s["mean_rel_z"] == pytest.approx(1.0, abs=0.1)
 
 
+def test_marker_observation_outside_its_image_is_not_used(sim, tmp_path):
+    """An observation measured on a resized copy (pixels beyond the image) is left out and
+    named in a warning; the marker's other views still measure it."""
+    gcp = parse_gcp_list(sim.gcp_list)
+    poses = read_poses(sim.poses_json)
+    counts = {k: sum(o.name == k for o in gcp.observations) for k in gcp.markers}
+    name = max(counts, key=counts.get)
+    assert counts[name] >= 3
+    lines = sim.gcp_list.read_text().splitlines()
+    out, done = [], False
+    for line in lines:
+        parts = line.split()
+        if not done and len(parts) >= 7 and parts[6] == name:
+            parts[3] = str(float(parts[3]) * 3.0 + 400.0)  # beyond the 320-pixel-wide frame
+            line, done = " ".join(parts), True
+        out.append(line)
+    bad = tmp_path / "gcp_resized.txt"
+    bad.write_text("\n".join(out) + "\n")
+    res = evaluate_markers(parse_gcp_list(bad), poses)
+    rec = res["markers"][name]
+    assert rec["status"] == "measured" and rec["n_views"] == counts[name] - 1
+    assert len(rec["outside_image"]) == 1 and np.linalg.norm(rec["error"]) < 0.01
+    assert any("outside their image" in w and name in w and "resized" in w for w in res["warnings"])
+    assert not any("outside" in w for w in evaluate_markers(gcp, poses)["warnings"])
+
+
 def test_markers_unmeasured_without_poses(sim):
     gcp = parse_gcp_list(sim.gcp_list)
     empty = PoseSet(crs=sim.crs, frames={})

@@ -18,6 +18,7 @@ over the markers not used as control, so the check stays independent.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,12 +74,14 @@ def control_observations(
     cameras: dict[int, CameraModel],
     frames: dict[int, Frame],
     local_frame: LocalFrame,
+    log: Callable[[str], None] | None = None,
 ) -> tuple[list[ControlObservation], dict[str, dict[str, Any]]]:
     """The control markers triangulated in the model frame, paired with their surveyed
     positions in the project frame (CRS minus the local origin, metres).
 
     ``poses`` are model-frame poses (world-to-camera ``R``, centre ``C``) of the
-    bundle-adjusted and localized frames, ``cameras`` their full-resolution cameras.
+    bundle-adjusted and localized frames, ``cameras`` their full-resolution cameras;
+    ``log`` receives a one-line warning about observations outside their image.
     Returns the observations and, for every control marker, a record: ``status``
     (``"control"``, or ``"unused"`` with a ``reason``), ``n_views``,
     ``reprojection_px`` and ``max_angle_deg``.
@@ -97,6 +100,13 @@ def control_observations(
                   markers={k: control.gcp.markers[k] for k in names},
                   observations=[o for o in control.gcp.observations if o.name in names])
     tri = triangulate_markers(sub, PoseSet(crs=None, frames=posed, georeferenced=False))
+    outside = [(k, o) for k, v in tri.items() for o in v.get("outside_image", [])]
+    if outside and log is not None:
+        k, o = outside[0]
+        cam = posed[o["image"]].camera
+        log(f"{control.gcp.path}: {len(outside)} control observation(s) outside their image, not used "
+            f"(first: {k}, line {o['line']}, pixel {o['pixel'][0]:g}, {o['pixel'][1]:g} in {o['image']}, "
+            f"{cam.width} x {cam.height} px: measured on a resized copy?)")
     surveyed = control.gcp.to_crs(local_frame.crs)
     out: list[ControlObservation] = []
     records: dict[str, dict[str, Any]] = {}

@@ -795,7 +795,7 @@ class Runner:
                 self._solver.localize_pending()
                 control, records = control_observations(
                     self.control, local_poses(self.windows, Similarity(), fallback_poses=False),
-                    window_cameras(self.frames, self.windows), self.frames, project,
+                    window_cameras(self.frames, self.windows), self.frames, project, log=self.log.warning,
                 )
             except ZedmapError as exc:
                 self.log.warning(f"ground control not used: {exc}")

@@ -297,6 +297,10 @@ def triangulate(
 def triangulate_markers(gcp: GcpList, poses: PoseSet) -> dict[str, dict[str, Any]]:
     """Every marker of ``gcp`` triangulated with the final ``poses`` (CRS metres).
 
+    An observation outside its image (full-resolution pixels, e.g. clicked on a
+    resized copy) is not used; it is listed in ``outside_image`` (image, GCP-list
+    line, pixel).
+
     Returns per marker: ``status`` (``"measured"`` or ``"unmeasured"`` with a
     ``reason``), ``n_views`` (posed observations), ``n_observations`` (all),
     ``estimate`` and ``reference`` (x, y, z in the poses' CRS), ``error``
@@ -312,14 +316,21 @@ def triangulate_markers(gcp: GcpList, poses: PoseSet) -> dict[str, dict[str, Any
         obs = by_marker.get(name, [])
         views: list[tuple[PosedFrame, np.ndarray]] = []
         used: set[str] = set()
+        outside = []
         for o in obs:
             pf = poses.find(o.image)
             if pf is None or pf.name in used:
+                continue
+            w, h = pf.camera.width, pf.camera.height
+            if not (-0.5 <= o.uv[0] <= w - 0.5 and -0.5 <= o.uv[1] <= h - 0.5):
+                outside.append({"image": pf.name, "line": o.line, "pixel": o.uv.tolist()})
                 continue
             used.add(pf.name)
             views.append((pf, o.uv))
         rec: dict[str, Any] = {"n_observations": len(obs), "n_views": len(views),
                                "reference": ref[name].tolist()}
+        if outside:
+            rec["outside_image"] = outside
         if len(views) < 2:
             rec.update(status="unmeasured",
                        reason=f"seen in {len(views)} posed frame(s), triangulation needs 2")
@@ -433,6 +444,14 @@ def evaluate_markers(
             rmse_z=float(np.sqrt(np.mean(errs[:, 2] ** 2))),
         )
     warnings = []
+    outside = [(k, o) for k, v in tri.items() for o in v.get("outside_image", [])]
+    if outside:
+        k, o = outside[0]
+        w = poses.frames[o["image"]].camera
+        warnings.append(
+            f"{len(outside)} marker observation(s) outside their image, not used (first: {k} on line "
+            f"{o['line']}, pixel {o['pixel'][0]:g}, {o['pixel'][1]:g} in {o['image']}, {w.width} x {w.height} px: "
+            "measured on a resized copy?)")
     if not poses.georeferenced or poses.crs is None:
         warnings.append("the run is not georeferenced: horizontal/vertical separations are in its local frame")
     return {
