@@ -263,3 +263,16 @@ def test_evaluate_leaves_the_run_s_control_points_out(control_run, sim_flight, c
     assert m["separations"]["n_markers"] == m["n_measured"] <= len(checks)
     assert main(["evaluate", str(out / "dsm.tif"), "--markers", str(sim_flight.gcp_list), "--run", str(out)]) == 0
     assert "ground control" in capsys.readouterr().out
+
+
+def test_demo_control_needs_three_markers(tmp_path: Path, capsys) -> None:
+    assert main(["demo", "-o", str(tmp_path / "d"), "--control", "2", "--progress", "none"]) != 0
+    assert "--control needs 0 (none) or at least 3 markers" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_spread_markers_picks_the_corners_first() -> None:
+    pts = {"c": np.array([0.0, 0.0, 0.0]), "ne": np.array([50.0, 50.0, 0.0]), "sw": np.array([-50.0, -50.0, 0.0]),
+           "nw": np.array([-50.0, 50.0, 0.0]), "se": np.array([50.0, -49.0, 0.0]), "n": np.array([0.0, 45.0, 0.0])}
+    assert set(spread_markers(pts, 4)) == {"ne", "sw", "nw", "se"}
+    assert spread_markers(pts, 10) == sorted(pts)
