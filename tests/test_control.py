@@ -276,3 +276,16 @@ def test_spread_markers_picks_the_corners_first() -> None:
            "nw": np.array([-50.0, 50.0, 0.0]), "se": np.array([50.0, -49.0, 0.0]), "n": np.array([0.0, 45.0, 0.0])}
     assert set(spread_markers(pts, 4)) == {"ne", "sw", "nw", "se"}
     assert spread_markers(pts, 10) == sorted(pts)
+
+
+def test_demo_without_gnss_reports_what_it_can(tmp_path: Path, capsys) -> None:
+    """A demo flight mapped without GNSS is in a local frame: the demo reports the camera
+    centres after a similarity and says why it does not compare the DSM, instead of failing."""
+    rc = main(["demo", "-o", str(tmp_path / "d"), "--frames", "6", "--strips", "1", "--width", "480",
+               "--set", "input.use_gnss=false", "--progress", "none"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "after similarity alignment (local frame)" in out and "give it ground control" in out
+    acc = json.loads((tmp_path / "d" / "demo_accuracy.json").read_text())
+    assert "dsm_vs_truth" not in acc and "markers" not in acc
+    assert acc["poses"]["relative_rmse_m"] < 0.10

@@ -150,7 +150,11 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         "poses": pose_accuracy(runner, truth),
     }
     dsm_path = run_dir / "dsm.tif"
-    if dsm_path.exists() and sim.dsm is not None:
+    georeferenced = runner.local_frame is not None and runner.local_frame.georeferenced
+    if not georeferenced:
+        result["not_georeferenced"] = ("the run is in a local frame (no GNSS): the DSM and the markers are not "
+                                       "compared with the truth; give it ground control (--control N)")
+    if dsm_path.exists() and sim.dsm is not None and georeferenced:
         est, ref = read_raster(dsm_path), read_raster(sim.dsm)
         result["dsm_quality"] = dsm_quality(est)
         result["dsm_vs_truth"] = compare_dsm(est, ref, align="xyz")
@@ -171,7 +175,7 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         result["dsm_completeness_of_seen"] = seen_completeness(est, sim, fused, (off["dx"], off["dy"]))
         result["gsd_m"] = sim.gsd
     poses_path = run_dir / "poses.json"
-    if poses_path.exists():
+    if poses_path.exists() and georeferenced:
         # Markers used as ground control are left out (poses.json lists them).
         result["markers"] = evaluate_markers(parse_gcp_list(sim.gcp_list), read_poses(poses_path))
     write_json_atomic(out / "demo_accuracy.json", result)
@@ -180,10 +184,14 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     p = result["poses"]
     print(f"\nzedmap demo: accuracy against the simulator's ground truth (GSD {sim.gsd * 100:.1f} cm)")
     print(f"  simulation {t_sim:.1f} s, pipeline {t_run:.1f} s ({result['seconds']['per_frame']:.2f} s per frame)")
-    if "relative_rmse_m" in p:
+    if "relative_rmse_m" in p and "not_georeferenced" in result:
+        print(f"  camera centres   {p['relative_rmse_m'] * 100:.1f} cm after similarity alignment (local frame)")
+    elif "relative_rmse_m" in p:
         print(f"  camera centres   {p['relative_rmse_m'] * 100:.1f} cm after similarity alignment, "
               f"{p['absolute_rmse_xy_m']:.2f} m XY / {p['absolute_rmse_z_m']:.2f} m Z absolute "
               f"(GNSS noise 2 m / 3 m), scale error {p['scale_error_percent']:+.2f} %")
+    if "not_georeferenced" in result:
+        print(f"  note             {result['not_georeferenced']}")
     if "dsm_vs_truth" in result:
         c = result["dsm_vs_truth"]
         a = c["aligned"]
