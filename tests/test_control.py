@@ -23,7 +23,7 @@ from zedmap_gis.plugins import load_registry
 # --------------------------------------------------------------------------
 # The similarity with control points
 # --------------------------------------------------------------------------
-def _scene(seed: int = 3, bad: float = 0.0):
+def _scene(seed: int = 3, bad: float = 0.0, gnss_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)):
     """A model frame that is the world tilted by 0.4 deg, scaled 1.02 and shifted;
     noisy GNSS at 12 camera centres, noisy nadir attitudes, and 5 exact control points
     (the first one ``bad`` metres off in height)."""
@@ -37,7 +37,7 @@ def _scene(seed: int = 3, bad: float = 0.0):
     centres = np.array([[x, y, 60.0] for x in (-40, -20, 0, 20, 40, 60) for y in (-15, 15)], float)
     obs = []
     for c in centres:
-        gnss = c + rng.normal(0, [2.0, 2.0, 3.0])
+        gnss = c + rng.normal(0, [2.0, 2.0, 3.0]) + np.asarray(gnss_bias)
         axis_w = np.array([0.0, 0.0, -1.0])
         axis_prior = Rotation.from_rotvec(np.radians(rng.normal(0, 0.2, 3))).apply(axis_w)
         obs.append(GeorefObservation(center_model=to_model(c), gnss_world=gnss,
@@ -90,6 +90,19 @@ def test_a_wrongly_surveyed_control_point_is_rejected_and_reported() -> None:
     sim_all, st_all = estimate_similarity(obs, 2.0, 3.0, control=control, control_k=1e9)
     assert st_all["control"]["used"] == 5
     assert np.abs(sim_all.apply(to_model(check)) - check).max() > 0.1
+
+
+def test_a_constant_gnss_offset_is_estimated_with_control() -> None:
+    """GNSS heights 25 m off (another vertical datum): with control points the offset is
+    estimated and reported, and neither pulls the fit nor gets the fixes rejected."""
+    obs, control, _, to_model, check = _scene(gnss_bias=(1.0, -0.5, 25.0))
+    sim, st = estimate_similarity(obs, 2.0, 3.0, control=control)
+    assert np.abs(sim.apply(to_model(check)) - check).max() < 0.02
+    off = st["control"]["gnss_offset_m"]
+    assert abs(off[2] - 25.0) < 2.0 and abs(off[0] - 1.0) < 1.5
+    assert st["used"] == len(obs) and st["rmse_z_m"] < 6.0  # after removing the offset
+    _, st0 = estimate_similarity(obs, 2.0, 3.0)
+    assert "control" not in st0 and st0["rmse_z_m"] < 6.0  # GNSS alone follows the offset
 
 
 def test_three_control_points_are_never_rejected_below_three() -> None:

@@ -122,7 +122,9 @@ class ControlConfig:
     independent checks); ``sigma_xy`` / ``sigma_z`` (metres, one sigma) the
     trust in a control point's surveyed and triangulated position; a control
     point more than ``reject_k`` sigmas off the fit of the others is rejected
-    (reported) while at least three remain. A flight without GNSS is
+    (reported) while at least three remain. With three or more, a constant
+    offset of the GNSS fixes (heights in another datum) is estimated and
+    reported instead of pulling the fit. A flight without GNSS is
     georeferenced by three or more control points alone (project CRS:
     ``input.crs``, else the GCP list's own when projected, else its UTM zone).
     Without a GCP list the georeference comes from GNSS and gimbal attitudes

@@ -89,7 +89,9 @@ def estimate_similarity(
     + sum |(s R m_j + t - w_j) / sigma_j|^2`` with GNSS outliers (beyond ``robust_k``
     sigmas) removed iteratively, and control points beyond ``control_k`` sigmas
     (the norm of the residual vector in sigmas) rejected one at a time, the worst
-    first, while at least three remain.
+    first, while at least three remain. With three or more control points a constant
+    offset of the GNSS fixes is estimated too (``control["gnss_offset_m"]``, metres: GNSS
+    minus the control points' frame), and the GNSS statistics are after removing it.
     Three or more control points suffice without GNSS. Returns the similarity and
     statistics (residuals in metres, count used; with control, ``control`` lists
     each point's residual and whether it was used).
@@ -123,12 +125,19 @@ def estimate_similarity(
     t0 = Q.mean(0) - s0 * R0 @ P.mean(0)
     sig = np.array([sigma_xy, sigma_xy, sigma_z])
     use = np.ones(len(C), bool)
+    # With three or more control points the GNSS fixes may share a constant offset (another
+    # vertical datum, a barometric altitude): it is estimated (x[7:10]) instead of pulling the fit.
+    with_offset = len(control) >= 3 and len(C) > 0
+
+    def gnss_residuals(x: np.ndarray, R: np.ndarray, s: float, rows: np.ndarray | slice) -> np.ndarray:
+        off = x[7:10] if with_offset else 0.0
+        return (s * C[rows] @ R.T + x[4:7] - G[rows] + off) / sig
 
     def fun(x: np.ndarray) -> np.ndarray:
         R = Rotation.from_rotvec(x[:3]).as_matrix()
         s = np.exp(x[3])
         t = x[4:7]
-        r = [((s * C[use] @ R.T + t - G[use]) / sig).ravel()]
+        r = [gnss_residuals(x, R, s, use).ravel()]
         for a, a0, sa in axes:
             r.append((R @ a - a0) / sa)
         if use_c.any():
@@ -137,14 +146,16 @@ def estimate_similarity(
 
     def solve(x: np.ndarray) -> np.ndarray:
         n_res = use.sum() * 3 + 3 * len(axes) + use_c.sum() * 3
-        return least_squares(fun, x, method="lm" if n_res >= 7 else "trf").x
+        return least_squares(fun, x, method="lm" if n_res >= len(x) else "trf").x
 
     x = np.concatenate([Rotation.from_matrix(R0).as_rotvec(), [np.log(s0)], t0])
+    if with_offset:
+        x = np.concatenate([x, np.mean(G - (s0 * C @ R0.T + t0), axis=0)])
     for _ in range(3):
         x = solve(x)
         R = Rotation.from_rotvec(x[:3]).as_matrix()
         s = float(np.exp(x[3]))
-        res = (s * C @ R.T + x[4:7] - G) / sig
+        res = gnss_residuals(x, R, s, slice(None))
         norm = np.linalg.norm(res, axis=1) / np.sqrt(3)
         new_use = norm < robust_k
         if not len(C) or new_use.sum() < max(2, len(C) // 2) or np.array_equal(new_use, use):
@@ -162,7 +173,7 @@ def estimate_similarity(
     R = Rotation.from_rotvec(x[:3]).as_matrix()
     s = float(np.exp(x[3]))
     sim = Similarity(s=s, R=R, t=x[4:7].copy())
-    resid = s * C @ R.T + sim.t - G
+    resid = gnss_residuals(x, R, s, slice(None)) * sig
     stats = {
         "frames": len(C),
         "used": int(use.sum()),
@@ -175,6 +186,7 @@ def estimate_similarity(
     if control:
         rc = sim.apply(M) - W
         stats["control"] = {
+            "gnss_offset_m": x[7:10].tolist() if with_offset else None,
             "points": len(control),
             "used": int(use_c.sum()),
             "rmse_xy_m": float(np.sqrt(np.mean((rc[use_c, :2] ** 2).sum(1)))) if use_c.any() else None,

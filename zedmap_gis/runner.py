@@ -818,6 +818,9 @@ class Runner:
                         if not res[name]["used"]:
                             rec["status"] = "rejected"
                             rec["reason"] = f"more than {self.config.control.reject_k:g} sigmas off the others' fit"
+                    elif rec["status"] == "control":  # no fit was made (too few fixes and points)
+                        rec["status"] = "unused"
+                        rec["reason"] = f"not used: {stats.get('status', 'no georeference')}"
                 summary["markers"] = records
                 used = sorted(n for n, r in records.items() if r["status"] == "control")
                 summary["names"] = used

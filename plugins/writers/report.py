@@ -519,6 +519,7 @@ def render_html(report: dict[str, Any], figures: dict[str, str]) -> str:
             ("GCP list", gc.get("gcp")), ("control points used / offered", f"{gc.get('used')} / {gc.get('points')}"),
             ("check points (kept out of the fit)", gc.get("check_points") or "none"),
             ("control residual RMSE xy / z (m)", [gc.get("rmse_xy_m"), gc.get("rmse_z_m")]),
+            ("GNSS offset from the control, east / north / up (m)", gc.get("gnss_offset_m") or "not estimated"),
         ] + ([("error", gc["error"])] if gc.get("error") else [])))
         if gc.get("markers"):
             parts.append(_grid_table(
