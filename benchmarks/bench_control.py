@@ -42,7 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from zedmap_gis.commands.demo import spread_markers  # noqa: E402
+from zedmap_gis.control import choose_control_points  # noqa: E402
 from zedmap_gis.metrics import evaluate_markers, parse_gcp_list, read_poses  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "control.json"
@@ -95,8 +95,7 @@ def run_one(flight: Path, out: Path, control: int) -> dict[str, Any]:
             "--camera", str(flight / "camera.json")]
     names: list[str] = []
     if control:
-        seen = {k: sum(o.name == k for o in gcp.observations) for k in gcp.markers}
-        names = spread_markers({k: v for k, v in gcp.markers.items() if seen[k] >= 3}, control)
+        names = choose_control_points(gcp, control)
         checks = sorted(set(gcp.markers) - set(names))
         args += ["--gcp", str(flight / "gcp_list.txt"), "--check-points", ",".join(checks)]
     t0 = time.monotonic()

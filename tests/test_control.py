@@ -11,9 +11,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from zedmap_gis.cli import main
-from zedmap_gis.commands.demo import spread_markers
 from zedmap_gis.config import load_config
-from zedmap_gis.control import load_ground_control
+from zedmap_gis.control import choose_control_points, load_ground_control, spread_markers
 from zedmap_gis.errors import ConfigError, ZedmapError
 from zedmap_gis.georef import ControlObservation, GeorefObservation, estimate_similarity
 from zedmap_gis.metrics import parse_gcp_list, read_poses
@@ -166,8 +165,7 @@ def test_a_flight_without_gnss_is_georeferenced_by_its_control_points(tmp_path: 
     levelling is a rotation, not a reflection), so one similarity places every camera."""
     sim = sim_flight
     gcp = parse_gcp_list(sim.gcp_list)
-    seen = {k: sum(o.name == k for o in gcp.observations) for k in gcp.markers}
-    control = spread_markers({k: v for k, v in gcp.markers.items() if seen[k] >= 3}, 5)
+    control = choose_control_points(gcp, 5)
     checks = sorted(set(gcp.markers) - set(control))
     out = tmp_path / "out"
     rc = main(["run", str(sim.images_dir), "-o", str(out), "--progress", "none", "-q", "--no-gnss",
@@ -206,8 +204,7 @@ def control_run(sim_flight, tmp_path_factory):
     """The shared simulated flight mapped with 4 spread markers as ground control (CLI)."""
     sim = sim_flight
     gcp = parse_gcp_list(sim.gcp_list)
-    seen = {k: sum(o.name == k for o in gcp.observations) for k in gcp.markers}
-    control = spread_markers({k: v for k, v in gcp.markers.items() if seen[k] >= 3}, 4)
+    control = choose_control_points(gcp, 4)
     checks = sorted(set(gcp.markers) - set(control))
     out = tmp_path_factory.mktemp("control_run")
     rc = main(["run", str(sim.images_dir), "-o", str(out), "--progress", "none", "-q",

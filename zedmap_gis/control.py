@@ -130,4 +130,33 @@ def control_observations(
     return out, records
 
 
-__all__ = ["MAX_REPROJECTION_PX", "GroundControl", "control_observations", "load_ground_control"]
+def spread_markers(markers: dict[str, np.ndarray], n: int) -> list[str]:
+    """``n`` marker names spread over the area: the one farthest from the markers' centre,
+    then each time the one farthest (horizontally) from those chosen."""
+    names = sorted(markers)
+    if n >= len(names):
+        return names
+    xy = np.array([markers[k][:2] for k in names], dtype=float)
+    chosen = [int(np.argmax(np.linalg.norm(xy - xy.mean(0), axis=1)))]
+    while len(chosen) < n:
+        d = np.min(np.linalg.norm(xy[:, None] - xy[chosen][None], axis=2), axis=1)
+        d[chosen] = -1.0
+        chosen.append(int(np.argmax(d)))
+    return sorted(names[i] for i in chosen)
+
+
+def choose_control_points(gcp: GcpList, n: int, min_views: int = 3) -> list[str]:
+    """``n`` markers of ``gcp`` to use as control points, as a surveyor would pick them: among
+    those observed in at least ``min_views`` images, spread over the area (:func:`spread_markers`)."""
+    seen = {k: sum(o.name == k for o in gcp.observations) for k in gcp.markers}
+    return spread_markers({k: v for k, v in gcp.markers.items() if seen[k] >= min_views}, n)
+
+
+__all__ = [
+    "MAX_REPROJECTION_PX",
+    "GroundControl",
+    "choose_control_points",
+    "control_observations",
+    "load_ground_control",
+    "spread_markers",
+]

@@ -65,21 +65,6 @@ def adjusted_centres(runner: Runner, truth: dict[str, Any]) -> tuple[np.ndarray,
     return np.array(est).reshape(-1, 3), np.array(tru).reshape(-1, 3), np.array(cluster, dtype=int)
 
 
-def spread_markers(markers: dict[str, np.ndarray], n: int) -> list[str]:
-    """``n`` marker names spread over the area: the one farthest from the markers' centre,
-    then each time the one farthest (horizontally) from those chosen."""
-    names = sorted(markers)
-    if n >= len(names):
-        return names
-    xy = np.array([markers[k][:2] for k in names], dtype=float)
-    chosen = [int(np.argmax(np.linalg.norm(xy - xy.mean(0), axis=1)))]
-    while len(chosen) < n:
-        d = np.min(np.linalg.norm(xy[:, None] - xy[chosen][None], axis=2), axis=1)
-        d[chosen] = -1.0
-        chosen.append(int(np.argmax(d)))
-    return sorted(names[i] for i in chosen)
-
-
 def pose_accuracy(runner: Runner, truth: dict[str, Any]) -> dict[str, Any]:
     """Camera-centre errors against the simulator's poses: after a similarity and a shift."""
     est, tru, _ = adjusted_centres(runner, truth)
@@ -126,11 +111,11 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         camera=str(sim.camera_json), markers=str(sim.gcp_list),
     )
     if args.control:
+        from ..control import choose_control_points
+
         gcp = parse_gcp_list(sim.gcp_list)
         refs = gcp.markers
-        seen = {k: sum(o.name == k for o in gcp.observations) for k in refs}
-        # As a surveyor would: control points among the markers seen in three images or more.
-        control = spread_markers({k: v for k, v in refs.items() if seen[k] >= 3}, args.control)
+        control = choose_control_points(gcp, args.control)
         if len(control) >= len(refs):
             raise ZedmapError(f"demo: --control {args.control} leaves no check point "
                               f"(the flight has {len(refs)} markers)")
