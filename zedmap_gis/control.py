@@ -130,6 +130,38 @@ def control_observations(
     return out, records
 
 
+def control_summary(
+    control: GroundControl,
+    records: dict[str, dict[str, Any]] | None,
+    fit_stats: dict[str, Any],
+    reject_k: float,
+    error: str | None = None,
+) -> dict[str, Any]:
+    """What the report says of the ground control: the fit's ``control`` statistics (taken
+    out of ``fit_stats``), the GCP list and check points, and, unless ``error`` (why no
+    control point could be used), every control marker's record (from
+    :func:`control_observations`) with its fit residual and final status, and ``names``,
+    the points the fit used."""
+    summary: dict[str, Any] = dict(fit_stats.pop("control", None) or {"points": 0, "used": 0})
+    summary.update(gcp=str(control.gcp.path), check_points=sorted(control.check_points))
+    if error is not None:
+        summary["error"] = error
+        return summary
+    res = summary.pop("residuals", {})
+    for name, rec in (records or {}).items():
+        if name in res:
+            rec.update(res[name])
+            if not res[name]["used"]:
+                rec["status"] = "rejected"
+                rec["reason"] = f"more than {reject_k:g} sigmas off the others' fit"
+        elif rec["status"] == "control":  # no fit was made (too few fixes and points)
+            rec["status"] = "unused"
+            rec["reason"] = f"not used: {fit_stats.get('status', 'no georeference')}"
+    summary["markers"] = records or {}
+    summary["names"] = sorted(n for n, r in (records or {}).items() if r["status"] == "control")
+    return summary
+
+
 def spread_markers(markers: dict[str, np.ndarray], n: int) -> list[str]:
     """``n`` marker names spread over the area: the one farthest from the markers' centre,
     then each time the one farthest (horizontally) from those chosen."""
@@ -157,6 +189,7 @@ __all__ = [
     "GroundControl",
     "choose_control_points",
     "control_observations",
+    "control_summary",
     "load_ground_control",
     "spread_markers",
 ]

@@ -299,8 +299,7 @@ class Runner:
                 self._geo = GeoConverter(crs)
                 alt = frame.gnss.altitude if frame.gnss.altitude is not None else 0.0
                 xyz = self._geo.to_projected(frame.gnss.lat, frame.gnss.lon, alt)[0]
-                origin = np.array([round(xyz[0], -2), round(xyz[1], -2), round(xyz[2])])
-                self.local_frame = LocalFrame(crs=crs_string(crs), origin=origin)
+                self.local_frame = LocalFrame(crs=crs_string(crs), origin=_rounded_origin(xyz))
                 self.log("project_frame", **self.local_frame.to_dict())
             else:
                 metric = self.config.input.flight_height is not None
@@ -781,11 +780,11 @@ class Runner:
             return None, {"status": "no BA"}
         if self._georef is not None:
             return self._georef
-        from .control import control_observations
+        from .control import control_observations, control_summary
         from .georef import Similarity
         from .products.cameras import local_poses, window_cameras
 
-        control, records, project = None, None, self.local_frame
+        control, records, error, project = None, None, None, self.local_frame
         if self.control is not None:
             try:
                 if project is None:
@@ -799,35 +798,18 @@ class Runner:
                 )
             except ZedmapError as exc:
                 self.log.warning(f"ground control not used: {exc}")
-                records = {"status": "error", "message": str(exc)}
+                error = str(exc)
         georef, stats = self._solver.final_georef(control, self.config.control.reject_k)
         if project is not self.local_frame and stats.get("status") == "ok" and self._finished:
             # A flight without GNSS, georeferenced by its control points alone.
             self.local_frame = project
             self.log("project_frame", source="ground control", **project.to_dict())
         if self.control is not None:
-            summary: dict[str, Any] = dict(stats.pop("control", None) or {"points": 0, "used": 0})
-            summary.update(gcp=str(self.control.gcp.path), check_points=sorted(self.control.check_points))
-            if isinstance(records, dict) and records.get("status") == "error":
-                summary["error"] = records["message"]
-            elif records is not None:
-                res = summary.pop("residuals", {})
-                for name, rec in records.items():
-                    if name in res:
-                        rec.update(res[name])
-                        if not res[name]["used"]:
-                            rec["status"] = "rejected"
-                            rec["reason"] = f"more than {self.config.control.reject_k:g} sigmas off the others' fit"
-                    elif rec["status"] == "control":  # no fit was made (too few fixes and points)
-                        rec["status"] = "unused"
-                        rec["reason"] = f"not used: {stats.get('status', 'no georeference')}"
-                summary["markers"] = records
-                used = sorted(n for n, r in records.items() if r["status"] == "control")
-                summary["names"] = used
-                if len(used) < 3:
-                    self.log.warning(f"{self.control.gcp.path}: only {len(used)} control point(s) triangulated: "
-                                     "the georeference rests mostly on GNSS")
-            stats["control"] = summary
+            stats["control"] = control_summary(self.control, records, stats, self.config.control.reject_k, error)
+            used = stats["control"].get("names")
+            if used is not None and len(used) < 3:
+                self.log.warning(f"{self.control.gcp.path}: only {len(used)} control point(s) triangulated: "
+                                 "the georeference rests mostly on GNSS")
         if self._finished:  # the windows do not change any more
             self._georef = (georef, stats)
         return georef, stats
@@ -853,8 +835,7 @@ class Runner:
         except ZedmapError as exc:
             raise ZedmapError(f"ground control: {exc}", gcp.path) from None
         xyz = np.array(list(gcp.to_crs(crs_string(crs)).values()), dtype=float).mean(axis=0)
-        origin = np.array([round(xyz[0], -2), round(xyz[1], -2), round(xyz[2])])
-        return LocalFrame(crs=crs_string(crs), origin=origin, georeferenced=True, metric=True)
+        return LocalFrame(crs=crs_string(crs), origin=_rounded_origin(xyz), georeferenced=True, metric=True)
 
     def _write_products(self) -> dict[str, str]:
         written: dict[str, str] = {}
@@ -907,6 +888,11 @@ class Runner:
         self.timer.add("writing", time.monotonic() - t)
         _remove_tree(self.work_dir / "cloud")  # the cloud's chunks: written to the LAZ by now
         return written
+
+
+def _rounded_origin(xyz: np.ndarray) -> np.ndarray:
+    """A local frame's origin near CRS point ``xyz`` (metres): x, y to 100 m, z to 1 m."""
+    return np.array([round(xyz[0], -2), round(xyz[1], -2), round(xyz[2])])
 
 
 def _remove_tree(path: Path) -> None:

@@ -384,9 +384,7 @@ def build_report(
         try:
             gcp = parse_gcp_list(markers_path)
             poses = pose_set_from_document(poses_document(products))
-            control = ((products.report.get("georef") or {}).get("control") or {}).get("names") or []
-            quality["markers"] = evaluate_markers(gcp, poses, min_separation=params.min_separation,
-                                                  control=control)
+            quality["markers"] = evaluate_markers(gcp, poses, min_separation=params.min_separation)
             marker_records = quality["markers"]["markers"]
         except ZedmapError as exc:
             quality["markers"] = {"status": "error", "message": str(exc)}

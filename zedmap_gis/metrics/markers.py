@@ -24,7 +24,6 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from itertools import combinations
 from pathlib import Path
@@ -414,21 +413,19 @@ def separation_errors(
     }
 
 
-def evaluate_markers(
-    gcp: GcpList, poses: PoseSet, min_separation: float = 1.0, control: Iterable[str] = ()
-) -> dict[str, Any]:
+def evaluate_markers(gcp: GcpList, poses: PoseSet, min_separation: float = 1.0) -> dict[str, Any]:
     """Triangulate the markers with the final poses and compute Eq. 4 (see the module docstring).
 
     Also reports the absolute error of the measured markers (estimate minus
     reference: mean vector, horizontal and vertical RMSE, metres), which
     includes the run's georeferencing offset that Eq. 4 cancels.
-    Markers named in ``control`` or in ``poses.control`` (ground control points
-    the run's georeference was fitted to, :mod:`zedmap_gis.control`) are
+    Markers named in ``poses.control`` (ground control points the run's
+    georeference was fitted to, :mod:`zedmap_gis.control`) are
     triangulated and listed with status ``"control"`` but left out of Eq. 4 and
     of the absolute error, so that both measure independent check points only.
     """
     tri = triangulate_markers(gcp, poses)
-    used_control = sorted((set(control) | set(poses.control)) & set(tri))
+    used_control = sorted(set(poses.control) & set(tri))
     for k in used_control:
         if tri[k]["status"] == "measured":
             tri[k]["status"] = "control"
