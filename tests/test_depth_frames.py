@@ -62,12 +62,22 @@ def test_depth_frames_selection() -> None:
     assert _partners(11, cluster, result) == [9, 12]
     assert _partners(13, cluster, result) == [12, 14]
     assert _partners(14, cluster, result) == [13, 12]
+    from zedmap_gis.depth import middle_partners
+
+    # The middle's partners: its BA neighbours, then the PnP-posed members, then the anchors.
+    assert middle_partners(cluster, result) == [11, 13]
+    assert middle_partners(cluster, result, 1) == [11]
+    assert middle_partners(cluster, result, 4) == [11, 13, 10, 14]
+    assert middle_partners(cluster, result, 9) == [11, 13, 10, 14, 9, 8]
 
 
 def test_bad_frames_value_is_a_config_error(sim_flight) -> None:
     with pytest.raises(ZedmapError, match="frames"):
         load_config(load_registry(), None, {"input": {"images": str(sim_flight.images_dir)},
                                             "depth_model": {"frames": "every"}})
+    with pytest.raises(ZedmapError, match="partners"):
+        load_config(load_registry(), None, {"input": {"images": str(sim_flight.images_dir)},
+                                            "depth_model": {"partners": 0}})
 
 
 def test_window_mode_fuses_every_window_frame(runs, sim_flight) -> None:

@@ -86,6 +86,23 @@ def _partners(ref: int, cluster: Cluster, result: WindowResult) -> list[int]:
     return out + rest[: max(0, 2 - len(out))]
 
 
+def middle_partners(cluster: Cluster, result: WindowResult, partners: int = 2) -> list[int]:
+    """The stereo partners of a cluster's middle frame, at most ``partners``: its
+    bundle-adjusted window neighbours, then the cluster's other members with a
+    PnP pose, nearest in the stream first, then the pose anchors (fixed frames of
+    the earlier windows) nearest in the stream. With the default two, a full window
+    gives its two neighbours and a short one is made up by the nearest anchors."""
+    mid = cluster.middle
+
+    def nearest(pool: list[int]) -> list[int]:
+        return sorted(pool, key=lambda f: (abs(f - mid), f))
+
+    window = nearest([f for f in cluster.window if f != mid and f in result.poses])
+    members = nearest([f for f in cluster.frames if f != mid and f not in window and f in result.localized])
+    fixed = nearest([f for f in result.fixed if f in result.poses and f not in window and f != mid])
+    return (window + members + fixed)[:partners]
+
+
 def build_request(
     cluster: Cluster,
     result: WindowResult,
@@ -94,13 +111,13 @@ def build_request(
     device: str = "cpu",
     seed: int = 0,
     reference: int | None = None,
+    partners: int = 2,
 ) -> DepthRequest:
     """The depth request of one frame of a cluster at ``width`` px: the frame (the middle by
     default), its stereo neighbours and its anchors.
 
-    The middle frame's neighbours are its BA neighbours (made up to two by the
-    pose anchors nearest in the stream when the window has fewer); another
-    frame's are given by :func:`_partners`. ``min_views`` comes from
+    The middle frame's neighbours are given by :func:`middle_partners`
+    (``partners`` of them); another frame's by :func:`_partners`. ``min_views`` comes from
     :func:`min_views`.
     """
     ref_id = cluster.middle if reference is None else reference
@@ -116,11 +133,7 @@ def build_request(
         raise ZedmapError(f"cluster {cluster.id}: {what} has no pose")
     ref = make_view(frames[ref_id], camera, pose_of(ref_id), width)
     if ref_id == cluster.middle:
-        others = [f for f in cluster.window if f != cluster.middle and f in result.poses]
-        if len(others) < 2:  # a short window: its nearest pose anchors make up the pair count
-            fixed = sorted((f for f in result.fixed if f in result.poses and f not in others),
-                           key=lambda f: abs(f - ref_id))
-            others += fixed[: 2 - len(others)]
+        others = middle_partners(cluster, result, partners)
     else:
         others = _partners(ref_id, cluster, result)
     neighbours = [make_view(frames[f], camera, pose_of(f), width) for f in others]

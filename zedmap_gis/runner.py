@@ -442,7 +442,9 @@ class Runner:
         previous = self.windows[-1] if self.windows else None
         # With middle-frame depth only, the members' PnP poses are not needed for
         # depth: they are found while the depth map is being made.
-        defer = self.stop_after in ("depth", "all") and self._depth_frames_mode == "middle"
+        # (More than two partners draw on the members' poses, so those are found first.)
+        defer = (self.stop_after in ("depth", "all") and self._depth_frames_mode == "middle"
+                 and getattr(self.config.depth_model.params, "partners", 2) <= 2)
         self.timer.current = cluster.id
         try:
             result = solver.solve(cluster, self.frames, self._flight_camera, previous, defer_members=defer)
@@ -490,6 +492,7 @@ class Runner:
         request = build_request(
             cluster, result, self.frames, width=params.width,
             device=self._depth_device, seed=params.seed, reference=frame,
+            partners=getattr(params, "partners", 2),
         )
         self.timer.add("depth_load", time.monotonic() - t, cluster.id)
         return request

@@ -176,16 +176,25 @@ class DepthParams:
     the cluster's other members, posed by PnP on the window's tie-points).
     More views fill the ground that buildings and trees hide from the middle
     frame, at one depth map (and fusion) per extra frame.
+
+    ``partners``: how many posed frames the middle frame's depth is made
+    against (its stereo neighbours): its two bundle-adjusted neighbours, then
+    the cluster's other members nearest in the stream (posed by PnP on the
+    window's tie-points), then the pose anchors. More partners give each
+    pixel more opinions, at one more stereo pair each.
     """
 
     width: int = 1024
     device: str = "auto"
     seed: int = 0
     frames: str = "middle"
+    partners: int = 2
 
     def __post_init__(self) -> None:
         if self.frames not in DEPTH_FRAMES:
             raise ValueError(f"frames must be one of {', '.join(DEPTH_FRAMES)}, not {self.frames!r}")
+        if self.partners < 1:
+            raise ValueError(f"partners must be at least 1, not {self.partners}")
 
 
 @dataclass
