@@ -302,6 +302,16 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
         for e in events:
             if e["event"] == "depth_done":
                 fused_at[e["cluster"]] = max(fused_at.get(e["cluster"], 0.0), wall0 + e["t"])
+        # A depth map skipped to keep up (depth_model.max_waiting, zedmap watch --live) is
+        # superseded by a newer cluster's map, which covers its ground: its frames count as
+        # fused when that map is (following the chain if that one was skipped too).
+        superseded = {e["cluster"]: e["superseded_by"] for e in events if e["event"] == "depth_skipped"}
+        for cluster in superseded:
+            c = cluster
+            while c in superseded and c not in fused_at:
+                c = superseded[c]
+            if c in fused_at:
+                fused_at[cluster] = fused_at[c]
         # The stream's last cluster closes only when the watch sees the stream pause (a few
         # frame intervals without a frame) or end (the idle timeout): its frames' latency
         # measures that setting, so it is also reported without them.
@@ -321,7 +331,10 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
                 lag.append(done - arrivals[closed_by[cluster]])
         row = {"experiment": "streaming", "dataset": name, "interval_s": args.interval, "frames": len(frames),
                "overrides": list(args.stream_set),
-               "frames_fused": len(lat), "clusters_fused": len(fused_at), "clusters_closed_by_pause": paused_clusters,
+               "frames_fused": len(lat), "clusters_fused": len(fused_at) - len(superseded),
+               "depth_maps_skipped": len(superseded),
+               "frames_skipped": sum(len(cluster_frames.get(c, [])) for c in superseded),
+               "clusters_closed_by_pause": paused_clusters,
                "peak_rss_mib": peak / 2**20,
                "returncode": proc.returncode, "stderr_tail": err[-1500:]}
 
@@ -452,14 +465,16 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         lines.append("")
     st = [r for r in rows if r["experiment"] == "streaming" and "latency_p95_s" in r]
     if st:
-        lines += ["| streaming | interval s | frames fused | frame latency median / p95 s | p95 / interval "
+        lines += ["| streaming | interval s | frames fused (of them with a skipped depth map) "
+                  "| frame latency median / p95 s | p95 / interval "
                   "| without the last cluster (closed by the pause or the idle timeout): "
                   "median / p95 s, p95 / interval "
                   "| lag after the cluster's last frame median / p95 s |", "|---|---|---|---|---|---|---|"]
         for r in st:
             live = (f"{r['latency_excl_end_median_s']:.1f} / {r['latency_excl_end_p95_s']:.1f}, "
                     f"{r['latency_excl_end_over_interval_p95']:.2f}" if "latency_excl_end_p95_s" in r else "")
-            lines.append(f"| {r['dataset']} | {r['interval_s']} | {r['frames_fused']} | {r['latency_median_s']:.1f} / "
+            fused = f"{r['frames_fused']} ({r.get('frames_skipped', 0)})"
+            lines.append(f"| {r['dataset']} | {r['interval_s']} | {fused} | {r['latency_median_s']:.1f} / "
                          f"{r['latency_p95_s']:.1f} | {r['latency_over_interval_p95']:.2f} | {live} | "
                          f"{r.get('cluster_lag_median_s', float('nan')):.1f} / "
                          f"{r.get('cluster_lag_p95_s', float('nan')):.1f} |")

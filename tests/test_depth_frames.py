@@ -78,6 +78,9 @@ def test_bad_frames_value_is_a_config_error(sim_flight) -> None:
     with pytest.raises(ZedmapError, match="partners"):
         load_config(load_registry(), None, {"input": {"images": str(sim_flight.images_dir)},
                                             "depth_model": {"partners": 0}})
+    with pytest.raises(ZedmapError, match="max_waiting"):
+        load_config(load_registry(), None, {"input": {"images": str(sim_flight.images_dir)},
+                                            "depth_model": {"max_waiting": -1}})
 
 
 def test_window_mode_fuses_every_window_frame(runs, sim_flight) -> None:

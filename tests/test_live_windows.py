@@ -100,3 +100,59 @@ def test_live_windows_on_toledo_leave_no_deep_outliers(tmp_path) -> None:
     ground = float(np.percentile(z, 10))
     assert z.size > 300_000
     assert (z < ground - 10.0).mean() < 0.001, (ground, int((z < ground - 10.0).sum()), z.size)
+
+
+def test_watch_live_sheds_waiting_depth_maps_and_run_live_does_not(tmp_path, sim_flight) -> None:
+    import argparse
+
+    from zedmap_gis.commands._pipeline_args import add_pipeline_args, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_pipeline_args(p)
+    args = p.parse_args([str(sim_flight.images_dir), "-o", str(tmp_path), "--live"])
+    reg = load_registry()
+    # A batch run feeds frames as fast as it can read them: skipping would drop most maps.
+    assert config_from_args(args, reg, source="folder").depth_model.params.max_waiting == 0
+    assert config_from_args(args, reg, source="watch").depth_model.params.max_waiting == 1
+    args = p.parse_args([str(sim_flight.images_dir), "-o", str(tmp_path)])
+    assert config_from_args(args, reg, source="watch").depth_model.params.max_waiting == 0
+
+
+def test_shedding_skips_the_oldest_waiting_maps_never_the_newest_or_a_running_one() -> None:
+    import threading
+    from concurrent.futures import Future
+    from types import SimpleNamespace
+
+    from zedmap_gis.model import Cluster
+
+    def fake_runner(limit: int, states: list[str]):
+        futures = []
+        for i, state in enumerate(states):
+            fut: Future = Future()
+            if state == "running":
+                assert fut.set_running_or_notify_cancel()
+            elif state == "done":
+                fut.set_result({"cluster": i})
+            futures.append((Cluster(id=i, frames=[i], window=[i], middle=i), fut))
+        logged = []
+        runner = SimpleNamespace(
+            config=SimpleNamespace(depth_model=SimpleNamespace(params=SimpleNamespace(max_waiting=limit))),
+            _futures=futures, _depth_skipped=[], _count_lock=threading.Lock(), _maps_submitted=len(states),
+            log=lambda event, **f: logged.append((event, f)))
+        Runner._shed_waiting_depth(runner, futures[-1][0])
+        return runner, futures, logged
+
+    # One running, three waiting (the newest last): with room for one, the two older ones go.
+    runner, futures, logged = fake_runner(1, ["done", "running", "waiting", "waiting", "waiting"])
+    assert [c.id for c, _ in runner._futures] == [0, 1, 4]
+    assert futures[2][1].cancelled() and futures[3][1].cancelled()
+    assert not futures[1][1].cancelled() and not futures[4][1].cancelled()
+    assert [r["cluster"] for r in runner._depth_skipped] == [2, 3]
+    assert all(r["superseded_by"] == 4 for r in runner._depth_skipped)
+    assert [e for e, _ in logged] == ["depth_skipped", "depth_skipped"]
+    assert runner._maps_submitted == 3
+    # Room for two: only the oldest waiting one goes; 0 turns shedding off.
+    runner, _, _ = fake_runner(2, ["running", "waiting", "waiting", "waiting"])
+    assert [c.id for c, _ in runner._futures] == [0, 2, 3]
+    runner, _, logged = fake_runner(0, ["running", "waiting", "waiting", "waiting"])
+    assert len(runner._futures) == 4 and not logged

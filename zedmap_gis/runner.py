@@ -88,7 +88,10 @@ class RunSummary:
     """What a run did: frames used and skipped, clusters, windows, depth maps, timings, products.
 
     ``depth_maps``: one record per depth map made (``cluster``, ``frame`` index,
-    ``path`` of the work file, ``valid`` fraction, ``seconds``).
+    ``path`` of the work file, ``valid`` fraction, ``seconds``);
+    ``depth_skipped``: one record per depth map skipped to keep up with a stream
+    (``depth_model.max_waiting``: ``cluster`` and ``superseded_by``, the cluster
+    whose newer map was handed on instead).
     """
 
     out_dir: Path
@@ -103,6 +106,7 @@ class RunSummary:
     metrics: dict[str, Any] = field(default_factory=dict)
     cluster_timings: dict[int, dict[str, float]] = field(default_factory=dict)
     depth_maps: list[dict[str, Any]] = field(default_factory=list)
+    depth_skipped: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -124,6 +128,7 @@ class RunSummary:
                 for w in self.windows
             ],
             "depth_maps": self.depth_maps,
+            "depth_skipped": self.depth_skipped,
             "timings": self.timings,
             "cluster_timings": self.cluster_timings,
             "products": self.products,
@@ -193,6 +198,7 @@ class Runner:
         self._next_index = 0
         self.ground_z: float | None = None
         self._futures: list[tuple[Cluster, Future[Any]]] = []
+        self._depth_skipped: list[dict[str, Any]] = []  # maps skipped to keep up (depth_model.max_waiting)
         self._fuse_lock = threading.Lock()
         self._depth_records: list[dict[str, Any]] = []
         self._finished = False
@@ -458,6 +464,7 @@ class Runner:
         if self.stop_after == "ba":
             return
         self._futures.extend((cluster, fut) for fut in self._submit_depth(cluster, result))
+        self._shed_waiting_depth(cluster)
         if defer:
             self.timer.current = cluster.id
             try:
@@ -520,6 +527,39 @@ class Runner:
 
         return [executor.submit(predict_depth, sc.name, sc.params, self._request(cluster, result, f))
                 for f in which]
+
+    def _shed_waiting_depth(self, newest: Cluster) -> None:
+        """Skip depth maps that still wait for the executor, oldest first, until at most
+        ``depth_model.max_waiting`` wait (the newest cluster's included; 0 = never skip).
+
+        Only futures that can say they have not started (``running()``) and accept
+        ``cancel()`` are skipped; a skipped map is logged ``depth_skipped`` with the
+        cluster whose newer map superseded it.
+        """
+        limit = int(getattr(self.config.depth_model.params, "max_waiting", 0) or 0)
+        if limit <= 0:
+            return
+        waiting = [(c, f) for c, f in self._futures
+                   if hasattr(f, "running") and not f.done() and not f.running()]
+        excess = len(waiting) - limit
+        if excess <= 0:
+            return
+        dropped = []
+        for cluster, fut in waiting:
+            if excess <= 0 or cluster.id == newest.id:
+                break
+            if fut.cancel():
+                dropped.append(fut)
+                excess -= 1
+                record = {"cluster": cluster.id, "frames": list(cluster.frames), "superseded_by": newest.id}
+                self._depth_skipped.append(record)
+                self.log("depth_skipped", level="warning", **record,
+                         message=f"cluster {cluster.id}: depth map skipped to keep up with the stream "
+                                 f"(cluster {newest.id} is newer; depth_model.max_waiting = {limit})")
+        if dropped:
+            self._futures = [(c, f) for c, f in self._futures if f not in dropped]
+            with self._count_lock:
+                self._maps_submitted -= len(dropped)
 
     def _depth_task(self, cluster: Cluster, result: WindowResult, frame: int | None = None) -> dict[str, Any]:
         """Depth of one frame of the cluster (the middle by default), then fusion (runs on the executor)."""
@@ -734,6 +774,7 @@ class Runner:
             seconds=time.monotonic() - self.t0,
             frame=self.local_frame,
             depth_maps=list(self._depth_records),
+            depth_skipped=list(self._depth_skipped),
         )
         write_json_atomic(self.out_dir / "run_summary.json", summary.to_dict())
         return summary
@@ -872,6 +913,8 @@ class Runner:
         self.timer.add("products", time.monotonic() - t)
         products.report["timings"] = self.timer.as_dict()
         products.report["final_adjustment"] = self._final_stats
+        if self._depth_skipped:
+            products.report["depth_skipped"] = list(self._depth_skipped)
         t = time.monotonic()
         # Writers are independent: run them side by side (GDAL, LAZ compression and
         # zlib release the GIL), each timed on its own.

@@ -182,6 +182,15 @@ class DepthParams:
     the cluster's other members nearest in the stream (posed by PnP on the
     window's tie-points), then the pose anchors. More partners give each
     pixel more opinions, at one more stereo pair each.
+
+    ``max_waiting``: load shedding for streams (0 = off, the default; ``zedmap
+    watch --live`` sets 1). When a new depth map is handed to the executor and
+    more than this many earlier ones still wait for it (not started), the
+    oldest waiting ones are skipped (logged ``depth_skipped``, counted in the
+    run summary): the map stays current with the drone on a machine that is
+    too slow for every frame. Meant for live windows, where consecutive depth
+    maps overlap by most of a frame and the newer map covers the skipped
+    one's ground; with the paper's clusters a skipped map leaves a gap.
     """
 
     width: int = 1024
@@ -189,12 +198,15 @@ class DepthParams:
     seed: int = 0
     frames: str = "middle"
     partners: int = 2
+    max_waiting: int = 0
 
     def __post_init__(self) -> None:
         if self.frames not in DEPTH_FRAMES:
             raise ValueError(f"frames must be one of {', '.join(DEPTH_FRAMES)}, not {self.frames!r}")
         if self.partners < 1:
             raise ValueError(f"partners must be at least 1, not {self.partners}")
+        if self.max_waiting < 0:
+            raise ValueError(f"max_waiting must be 0 (off) or more, not {self.max_waiting}")
 
 
 @dataclass

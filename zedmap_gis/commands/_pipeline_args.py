@@ -55,7 +55,9 @@ def add_pipeline_args(p: argparse.ArgumentParser) -> None:
         "--live", action="store_true",
         help="live windows for the lowest latency: every frame is bundle-adjusted against the frames "
              "before it (held fixed) and mapped as soon as it arrives, instead of waiting for its "
-             "cluster to close (clustering.max_frames = 1; a depth map per frame, about twice the CPU time)",
+             "cluster to close (clustering.max_frames = 1; a depth map per frame, about twice the CPU time; "
+             "with zedmap watch, a depth map still waiting when a newer one comes is skipped: "
+             "depth_model.max_waiting = 1)",
     )
     g.add_argument(
         "--stop-after", choices=("clusters", "ba", "depth", "all"), default="all",
@@ -78,6 +80,9 @@ def config_from_args(args: argparse.Namespace, registry: Registry, source: str) 
         clu = over.setdefault("clustering", {})
         clu.setdefault("max_frames", 1)
         clu.setdefault("hold_for_tail", False)
+        if source == "watch":
+            # Real time: a depth map that waits while a newer one comes is skipped.
+            over.setdefault("depth_model", {}).setdefault("max_waiting", 1)
     over.setdefault("input", {})["images"] = str(Path(args.images).resolve())
     over.setdefault("frame_source", {}).setdefault("name", source)
     cfg = load_config(registry, args.config, over, stop_after=args.stop_after)
@@ -99,5 +104,9 @@ def print_summary(summary: Any, quiet: bool) -> None:
         if rm:
             print(f"zedmap: bundle adjustment: {len(summary.windows) - len(failed)} windows, "
                   f"reprojection RMSE {min(rm):.2f}-{max(rm):.2f} px, {len(failed)} fell back to GNSS")
+    skipped_maps = getattr(summary, "depth_skipped", None) or []
+    if skipped_maps:
+        print(f"zedmap: {len(skipped_maps)} depth map(s) skipped to keep up with the stream "
+              f"(depth_model.max_waiting; newer maps cover their ground)")
     for key, path in summary.products.items():
         print(f"  {key:<22} {path}")
