@@ -331,7 +331,8 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
                 lag.append(done - arrivals[closed_by[cluster]])
         row = {"experiment": "streaming", "dataset": name, "interval_s": args.interval, "frames": len(frames),
                "overrides": list(args.stream_set),
-               "frames_fused": len(lat), "clusters_fused": len(fused_at) - len(superseded),
+               "frames_fused": len(lat),
+               "clusters_fused": len({e["cluster"] for e in events if e["event"] == "depth_done"}),
                "depth_maps_skipped": len(superseded),
                "frames_skipped": sum(len(cluster_frames.get(c, [])) for c in superseded),
                "clusters_closed_by_pause": paused_clusters,
