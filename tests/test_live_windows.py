@@ -125,7 +125,8 @@ def test_shedding_skips_the_oldest_waiting_maps_never_the_newest_or_a_running_on
 
     from zedmap_gis.model import Cluster
 
-    def fake_runner(limit: int, states: list[str]):
+    def fake_runner(limit: int, states: list[str], arrived: float | None = 10.0):
+        # Cluster i's frame arrived at time i, the newest one's at ``arrived``.
         futures = []
         for i, state in enumerate(states):
             fut: Future = Future()
@@ -138,6 +139,8 @@ def test_shedding_skips_the_oldest_waiting_maps_never_the_newest_or_a_running_on
         runner = SimpleNamespace(
             config=SimpleNamespace(depth_model=SimpleNamespace(params=SimpleNamespace(max_waiting=limit))),
             _futures=futures, _depth_skipped=[], _count_lock=threading.Lock(), _maps_submitted=len(states),
+            _arrived={} if arrived is None else {**{i: float(i) for i in range(len(states) - 1)},
+                                                 len(states) - 1: arrived},
             log=lambda event, **f: logged.append((event, f)))
         Runner._shed_waiting_depth(runner, futures[-1][0])
         return runner, futures, logged
@@ -155,4 +158,12 @@ def test_shedding_skips_the_oldest_waiting_maps_never_the_newest_or_a_running_on
     runner, _, _ = fake_runner(2, ["running", "waiting", "waiting", "waiting"])
     assert [c.id for c, _ in runner._futures] == [0, 2, 3]
     runner, _, logged = fake_runner(0, ["running", "waiting", "waiting", "waiting"])
+    assert len(runner._futures) == 4 and not logged
+    # Not behind a live stream: the newest frame was there as early as the waiting ones
+    # (a folder full before the watch began), or its arrival is unknown (a batch run).
+    runner, _, logged = fake_runner(1, ["running", "waiting", "waiting", "waiting"], arrived=1.5)
+    assert [c.id for c, _ in runner._futures] == [0, 2, 3] and len(logged) == 1  # only frame 1 came before
+    runner, _, logged = fake_runner(1, ["running", "waiting", "waiting", "waiting"], arrived=1.0)
+    assert len(runner._futures) == 4 and not logged
+    runner, _, logged = fake_runner(1, ["running", "waiting", "waiting", "waiting"], arrived=None)
     assert len(runner._futures) == 4 and not logged

@@ -199,6 +199,7 @@ class Runner:
         self.ground_z: float | None = None
         self._futures: list[tuple[Cluster, Future[Any]]] = []
         self._depth_skipped: list[dict[str, Any]] = []  # maps skipped to keep up (depth_model.max_waiting)
+        self._arrived: dict[int, float] = {}  # frame index -> arrival (monotonic s), from a live source
         self._fuse_lock = threading.Lock()
         self._depth_records: list[dict[str, Any]] = []
         self._finished = False
@@ -392,11 +393,18 @@ class Runner:
             )
         return self._solver
 
-    def feed(self, path: str | Path) -> list[Cluster]:
-        """Process one more frame; returns the clusters it closed (already processed)."""
+    def feed(self, path: str | Path, arrived: float | None = None) -> list[Cluster]:
+        """Process one more frame; returns the clusters it closed (already processed).
+
+        ``arrived``: when the frame appeared (``time.monotonic()`` seconds; a live
+        source's arrival time), which lets ``depth_model.max_waiting`` tell a
+        stream the run is behind from a backlog of frames that were all there
+        already (see :meth:`_shed_waiting_depth`)."""
         frame = self.ingest(Path(path))
         if frame is None:
             return []
+        if arrived is not None:
+            self._arrived[frame.index] = float(arrived)
         if self.prefetch_features and self.stop_after != "clusters":
             self._window_solver().store.prefetch(frame)
         t = time.monotonic()
@@ -532,13 +540,21 @@ class Runner:
         """Skip depth maps that still wait for the executor, oldest first, until at most
         ``depth_model.max_waiting`` wait (the newest cluster's included; 0 = never skip).
 
-        Only futures that can say they have not started (``running()``) and accept
-        ``cancel()`` are skipped; a skipped map is logged ``depth_skipped`` with the
-        cluster whose newer map superseded it.
+        Only while the run is behind a live stream: a waiting map is skipped only if
+        the newest cluster's frames all arrived (:meth:`feed`'s ``arrived``, the
+        time a folder scan first saw them) later than the waiting map's frames. A
+        batch run (no arrival times), or a watch of a folder that was full before
+        it began (one scan saw every frame), skips nothing. Only futures that can say they have not
+        started (``running()``) and accept ``cancel()`` are skipped; a skipped map
+        is logged ``depth_skipped`` with the cluster whose newer map superseded it.
         """
         limit = int(getattr(self.config.depth_model.params, "max_waiting", 0) or 0)
         if limit <= 0:
             return
+        arrivals = [self._arrived.get(f) for f in newest.frames]
+        if not arrivals or any(a is None for a in arrivals):
+            return
+        came = min(a for a in arrivals if a is not None)
         waiting = [(c, f) for c, f in self._futures
                    if hasattr(f, "running") and not f.done() and not f.running()]
         excess = len(waiting) - limit
@@ -548,6 +564,9 @@ class Runner:
         for cluster, fut in waiting:
             if excess <= 0 or cluster.id == newest.id:
                 break
+            theirs = [self._arrived.get(f) for f in cluster.frames]
+            if any(a is None or a >= came for a in theirs):
+                continue  # the newer frames were there as early: a backlog, not a live lag
             if fut.cancel():
                 dropped.append(fut)
                 excess -= 1

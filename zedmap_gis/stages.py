@@ -188,7 +188,9 @@ class DepthParams:
     more than this many earlier ones still wait for it (not started), the
     oldest waiting ones are skipped (logged ``depth_skipped``, counted in the
     run summary): the map stays current with the drone on a machine that is
-    too slow for every frame. Meant for live windows, where consecutive depth
+    too slow for every frame. Only maps of frames that arrived before the new
+    frame are skipped (the run is behind a live stream): a batch run, or a
+    watch of a folder that was full before it began, maps every frame. Meant for live windows, where consecutive depth
     maps overlap by most of a frame and the newer map covers the skipped
     one's ground; with the paper's clusters a skipped map leaves a gap.
     """

@@ -74,11 +74,17 @@ class WatchParams(FrameSourceParams):
 
 
 class WatchSource:
-    """Polls a folder and yields each new, finished image once, oldest first."""
+    """Polls a folder and yields each new, finished image once, oldest first.
+
+    ``first_seen`` maps each yielded file's name to when the folder scan first
+    saw it (``time.monotonic()`` seconds): its arrival, which the runner uses to
+    tell a live stream from a folder that was full before the watch began.
+    """
 
     def __init__(self, params: WatchParams, context: Any = None) -> None:
         self.params = params
         self.seen: set[str] = set()
+        self.first_seen: dict[str, float] = {}
 
     @staticmethod
     def _candidate(p: Path) -> bool:
@@ -126,6 +132,7 @@ class WatchSource:
             for _, name, p in sorted(ready):
                 self.seen.add(name)
                 arrivals.append(pending.pop(name)[2])
+                self.first_seen[name] = arrivals[-1]
                 last_new = time.monotonic()
                 paused = False
                 yield p

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+from pathlib import Path
 from typing import Any
 
 from ..plugins import load_registry
@@ -67,7 +68,7 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
                 # No new frame for a while: map the open cluster now (the flight may be over).
                 runner.pause()
                 continue
-            runner.feed(path)
+            runner.feed(path, arrived=getattr(source, "first_seen", {}).get(Path(path).name))
             progress.update("frames", 1, path.name)
     except KeyboardInterrupt:
         if not args.quiet:
