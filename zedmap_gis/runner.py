@@ -544,17 +544,18 @@ class Runner:
         the newest cluster's frames all arrived (:meth:`feed`'s ``arrived``, the
         time a folder scan first saw them) later than the waiting map's frames. A
         batch run (no arrival times), or a watch of a folder that was full before
-        it began (one scan saw every frame), skips nothing. Only futures that can say they have not
-        started (``running()``) and accept ``cancel()`` are skipped; a skipped map
-        is logged ``depth_skipped`` with the cluster whose newer map superseded it.
+        it began (one scan saw every frame), skips nothing. Only futures that can
+        say they have not started (``running()``) and accept ``cancel()`` are
+        skipped; a skipped map is logged ``depth_skipped`` with the cluster whose
+        newer map superseded it.
         """
         limit = int(getattr(self.config.depth_model.params, "max_waiting", 0) or 0)
         if limit <= 0:
             return
-        arrivals = [self._arrived.get(f) for f in newest.frames]
-        if not arrivals or any(a is None for a in arrivals):
+        new = _arrivals(self._arrived, newest)
+        if not new:
             return
-        came = min(a for a in arrivals if a is not None)
+        came = min(new)
         waiting = [(c, f) for c, f in self._futures
                    if hasattr(f, "running") and not f.done() and not f.running()]
         excess = len(waiting) - limit
@@ -564,8 +565,8 @@ class Runner:
         for cluster, fut in waiting:
             if excess <= 0 or cluster.id == newest.id:
                 break
-            theirs = [self._arrived.get(f) for f in cluster.frames]
-            if any(a is None or a >= came for a in theirs):
+            theirs = _arrivals(self._arrived, cluster)
+            if not theirs or max(theirs) >= came:
                 continue  # the newer frames were there as early: a backlog, not a live lag
             if fut.cancel():
                 dropped.append(fut)
@@ -953,6 +954,12 @@ class Runner:
         self.timer.add("writing", time.monotonic() - t)
         _remove_tree(self.work_dir / "cloud")  # the cloud's chunks: written to the LAZ by now
         return written
+
+
+def _arrivals(arrived: dict[int, float], cluster: Cluster) -> list[float] | None:
+    """Arrival times (monotonic s) of the cluster's frames; ``None`` unless all are known."""
+    times = [arrived.get(f) for f in cluster.frames]
+    return None if None in times else times  # type: ignore[return-value]
 
 
 def _rounded_origin(xyz: np.ndarray) -> np.ndarray:

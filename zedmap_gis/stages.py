@@ -190,9 +190,10 @@ class DepthParams:
     run summary): the map stays current with the drone on a machine that is
     too slow for every frame. Only maps of frames that arrived before the new
     frame are skipped (the run is behind a live stream): a batch run, or a
-    watch of a folder that was full before it began, maps every frame. Meant for live windows, where consecutive depth
-    maps overlap by most of a frame and the newer map covers the skipped
-    one's ground; with the paper's clusters a skipped map leaves a gap.
+    watch of a folder that was full before it began, maps every frame. Meant
+    for live windows, where consecutive depth maps overlap by most of a frame
+    and the newer map covers the skipped one's ground; with the paper's
+    clusters a skipped map leaves a gap.
     """
 
     width: int = 1024

@@ -104,9 +104,8 @@ def print_summary(summary: Any, quiet: bool) -> None:
         if rm:
             print(f"zedmap: bundle adjustment: {len(summary.windows) - len(failed)} windows, "
                   f"reprojection RMSE {min(rm):.2f}-{max(rm):.2f} px, {len(failed)} fell back to GNSS")
-    skipped_maps = getattr(summary, "depth_skipped", None) or []
-    if skipped_maps:
-        print(f"zedmap: {len(skipped_maps)} depth map(s) skipped to keep up with the stream "
+    if summary.depth_skipped:
+        print(f"zedmap: {len(summary.depth_skipped)} depth map(s) skipped to keep up with the stream "
               f"(depth_model.max_waiting; newer maps cover their ground)")
     for key, path in summary.products.items():
         print(f"  {key:<22} {path}")
