@@ -258,14 +258,14 @@ def run_ours(images: Path, work: Path, downsample: float | None, backend: str,
              stop_after: str = "ba") -> dict[str, Any]:
     """Our pipeline up to BA (or end to end); georeferenced camera centres by image name."""
     from zedmap_gis.config import load_config
+    from zedmap_gis.pipeline import Runner
     from zedmap_gis.plugins import load_registry
-    from zedmap_gis.runner import Runner
 
     reg = load_registry()
-    matcher: dict[str, Any] = {"name": "sift"}
+    overrides: dict[str, Any] = {"input": {"images": str(images)}, "matcher": {"name": "sift"},
+                                 "bundle_adjuster": {"name": backend}}
     if downsample is not None:
-        matcher["downsample"] = downsample
-    overrides = {"input": {"images": str(images)}, "matcher": matcher, "bundle_adjuster": {"name": backend}}
+        overrides["matching"] = {"downsample": downsample}
     cfg = load_config(reg, None, overrides, stop_after=stop_after)
     src = reg.create("frame_source", cfg.frame_source.name, cfg.frame_source.params, None)
     paths = list(src.paths(images))
@@ -273,7 +273,7 @@ def run_ours(images: Path, work: Path, downsample: float | None, backend: str,
     runner = Runner(cfg, reg, work / "ours", stop_after=stop_after)
     summary = runner.run(paths, total=len(paths))
     total, cpu = time.perf_counter() - t, time.process_time() - c0
-    georef, gstats = runner._solver.final_georef() if runner._solver is not None else (None, {})
+    georef, gstats = runner.georef.final()
     centres: dict[str, np.ndarray] = {}  # bundle-adjusted window frames
     localized: dict[str, np.ndarray] = {}  # cluster members placed by PnP on the tie-points
     n_fallback = 0

@@ -42,7 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from zedmap_gis.control import choose_control_points  # noqa: E402
+from zedmap_gis.georef.control import choose_control_points  # noqa: E402
 from zedmap_gis.metrics import evaluate_markers, parse_gcp_list, read_poses  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "control.json"

@@ -104,8 +104,6 @@ def make_backend(name: str, weights: str | None, args: argparse.Namespace):
         "murre": (MurreDepth, MurreParams, "murre"),
     }[name]
     params = params_cls(
-        width=args.width,
-        device=args.device,
         dtype=args.dtype,
         steps=args.steps,
         ensemble=args.ensemble,
@@ -123,6 +121,7 @@ def bench_one(name: str, weights: str | None, args: argparse.Namespace, scene) -
     frames = []
     for i in range(args.repeats):
         request, truth = synthetic_request(args.width, height, n_anchors=args.anchors, seed=i, scene=scene)
+        request = dataclasses.replace(request, device=args.device)  # depth.device: the request carries it
         t0 = time.perf_counter()
         dm = backend.predict(request)
         wall = time.perf_counter() - t0

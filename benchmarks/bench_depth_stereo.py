@@ -69,13 +69,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def backend_params(name: str, width: int, overrides: list[str]) -> Any:
-    """The backend's parameter dataclass with ``width`` and the ``--set`` overrides."""
+    """The backend's parameter dataclass with the ``--set`` overrides (the processing
+    ``width`` is the requests', not the backend's)."""
     from zedmap_gis.config import build_dataclass, parse_overrides
     from zedmap_gis.plugins import load_registry
 
     reg = load_registry().get("depth_model", name)
     values = parse_overrides(overrides).get(name, {})
-    values["width"] = width
     return reg, build_dataclass(reg.impl.params_type, values, name)
 
 
@@ -208,8 +208,8 @@ def bench_real(args: argparse.Namespace) -> dict[str, Any]:
     from zedmap_gis.config import load_config
     from zedmap_gis.depth import build_request
     from zedmap_gis.model import Anchors
+    from zedmap_gis.pipeline import Runner
     from zedmap_gis.plugins import load_registry
-    from zedmap_gis.runner import Runner
 
     images = args.real / "images"
     reg = load_registry()

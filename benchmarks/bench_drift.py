@@ -29,8 +29,8 @@ def run_one(root: Path, seed: int, frames: int, strips: int, width: int,
     from zedmap_gis.commands.demo import adjusted_centres
     from zedmap_gis.config import load_config
     from zedmap_gis.geometry import similarity_transform
+    from zedmap_gis.pipeline import Runner
     from zedmap_gis.plugins import load_registry
-    from zedmap_gis.runner import Runner
     from zedmap_gis.simulate import SimParams, simulate
 
     sim = simulate(root / "flight", SimParams(frames=frames, strips=strips, width=width,
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--strips", type=int, default=4)
     ap.add_argument("--width", type=int, default=1024, help="simulated frame width (pixels)")
-    ap.add_argument("--set", default="{}", help='config overrides as JSON, e.g. \'{"matcher": {"min_width": 1024}}\'')
+    ap.add_argument("--set", default="{}", help='config overrides as JSON, e.g. \'{"matching": {"min_width": 1024}}\'')
     ap.add_argument("--out", type=Path, default=RESULTS / "drift.json")
     args = ap.parse_args(argv)
     overrides = json.loads(args.set)

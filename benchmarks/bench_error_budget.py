@@ -133,8 +133,8 @@ def direct_dsm(sim: Any, frames: list[str], truth_depths: dict[str, Path], like:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from zedmap_gis.config import load_config
+    from zedmap_gis.pipeline import Runner
     from zedmap_gis.plugins import load_registry
-    from zedmap_gis.runner import Runner
     from zedmap_gis.simulate import SimParams, simulate
 
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="zedmap_budget_"))
@@ -149,8 +149,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         registry = load_registry(extra_plugins=extra)
         over: dict[str, Any] = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv),
                                           "camera": str(sim.camera_json)},
-                                "depth_model": {"name": "stereo" if variant == "stereo" else "oracle",
-                                                "width": args.width},
+                                "depth_model": {"name": "stereo" if variant == "stereo" else "oracle"},
+                                "depth": {"width": args.width},
                                 "products": {"dsm_cell": args.dsm_cell}}
         cfg = load_config(registry, None, over)
         t0 = time.perf_counter()

@@ -37,6 +37,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import sys
@@ -51,13 +52,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from zedmap_gis.bundle.final import merge_tracks  # noqa: E402
-from zedmap_gis.bundle.window import prior_axis  # noqa: E402
+from zedmap_gis.bundle.flight_adjust import flight_priors  # noqa: E402
 from zedmap_gis.cli import build_parser  # noqa: E402
 from zedmap_gis.commands._pipeline_args import config_from_args  # noqa: E402
-from zedmap_gis.georef import GeorefObservation, estimate_similarity  # noqa: E402
+from zedmap_gis.georef import GeorefObservation, estimate_similarity, prior_axis  # noqa: E402
+from zedmap_gis.metrics import NMAD_FACTOR  # noqa: E402
 from zedmap_gis.model import Pose  # noqa: E402
+from zedmap_gis.pipeline import Runner  # noqa: E402
 from zedmap_gis.plugins import load_registry  # noqa: E402
-from zedmap_gis.runner import Runner  # noqa: E402
 from zedmap_gis.stages import BAProblem  # noqa: E402
 
 
@@ -94,7 +96,7 @@ def against_reference(points_world: np.ndarray, ref: np.ndarray, tree: Any) -> d
     ok = np.isfinite(d).all(1)
     dz = points_world[ok, 2] - np.median(ref[i[ok], 2], axis=1)
     med = float(np.median(dz))
-    nmad = float(1.4826 * np.median(np.abs(dz - med)))
+    nmad = float(NMAD_FACTOR * np.median(np.abs(dz - med)))
     X = points_world[ok, :2] - points_world[ok, :2].mean(0)
     A = np.c_[X, np.ones(len(X))]
     keep = np.abs(dz - med) < 3 * nmad
@@ -104,7 +106,7 @@ def against_reference(points_world: np.ndarray, ref: np.ndarray, tree: Any) -> d
 
 
 def _nmad(v: np.ndarray) -> float:
-    return float(1.4826 * np.median(np.abs(v - np.median(v))))
+    return float(NMAD_FACTOR * np.median(np.abs(v - np.median(v))))
 
 
 def _fits(xy: np.ndarray, z: np.ndarray) -> dict[str, float]:
@@ -173,18 +175,19 @@ def main() -> int:
     src = reg.create("frame_source", cfg.frame_source.name, cfg.frame_source.params, None)
     paths = list(src.paths(args.images))
     runner = Runner(cfg, reg, out, stop_after="ba")
-    solver = runner._window_solver()
-    solver.track_log = []
+    runner.solver.keep_tracks()
     runner.run(paths, total=len(paths))
-    frames, params, cam = runner.frames, solver.params, solver._camera
+    track_log = runner.solver.chain.track_log
+    frames, params, cam = runner.frames, runner.config.bundle, runner.flight.camera
+    georef = copy.copy(runner.georef)
     if args.nadir_sigma is not None:
         params = dataclasses.replace(params, nadir_sigma_deg=args.nadir_sigma)
-    pts0, of, op, ouv, poses0 = merge_tracks(solver.track_log)
-    s = solver.track_log[-1].scale[0]
+        georef.nadir_sigma_deg = args.nadir_sigma
+    pts0, of, op, ouv, poses0 = merge_tracks(track_log)
+    s = track_log[-1].scale[0]
     cam_m = dataclasses.replace(cam, width=int(round(cam.width * s)), height=int(round(cam.height * s)),
                                 fx=cam.fx * s, fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5, cy=(cam.cy + 0.5) * s - 0.5)
-    solver.params = params  # the --nadir-sigma override
-    priors, axis_priors = solver._global_priors(frames, solver.track_log)
+    priors, axis_priors = flight_priors(frames, track_log, georef, params)
 
     ref = tree = None
     if args.reference is not None:
@@ -210,7 +213,7 @@ def main() -> int:
                             max_iterations=params.max_iterations, refine_intrinsics=refine,
                             axis_priors=axis_priors)
         t = time.perf_counter()
-        sol = solver.backend.solve(problem)
+        sol = runner.solver.backend.solve(problem)
         sim, row = bending(sol.poses, frames, params)
         row.update(variant=f"global BA, refine {'+'.join(refine) or 'nothing'}", focal_px=sol.camera.fx / s,
                    k1=sol.camera.k1, k2=sol.camera.k2, k3=sol.camera.k3, p1=sol.camera.p1, p2=sol.camera.p2,

@@ -302,7 +302,7 @@ def exp_streaming(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
         for e in events:
             if e["event"] == "depth_done":
                 fused_at[e["cluster"]] = max(fused_at.get(e["cluster"], 0.0), wall0 + e["t"])
-        # A depth map skipped to keep up (depth_model.max_waiting, zedmap watch --live) is
+        # A depth map skipped to keep up (depth.max_waiting, zedmap watch --live) is
         # superseded by a newer cluster's map, which covers its ground: its frames count as
         # fused when that map is (following the chain if that one was skipped too).
         superseded = {e["cluster"]: e["superseded_by"] for e in events if e["event"] == "depth_skipped"}

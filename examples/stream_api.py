@@ -2,7 +2,7 @@
 
     python examples/stream_api.py IMAGES OUT [--stop-after clusters|ba|depth|all]
 
-The same :class:`~zedmap_gis.runner.Runner` drives ``zedmap run`` and
+The same :class:`~zedmap_gis.pipeline.Runner` drives ``zedmap run`` and
 ``zedmap watch``; here frames are fed by hand, as a drone link would.
 """
 
@@ -12,8 +12,8 @@ import argparse
 from pathlib import Path
 
 from zedmap_gis.config import load_config
+from zedmap_gis.pipeline import Runner
 from zedmap_gis.plugins import load_registry
-from zedmap_gis.runner import Runner
 
 
 def main() -> None:

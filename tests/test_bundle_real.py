@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from zedmap_gis.config import load_config
+from zedmap_gis.pipeline import Runner
 from zedmap_gis.plugins import load_registry
-from zedmap_gis.runner import Runner
 
 
 @pytest.mark.parametrize("dataset", ["toledo", "brighton_beach"])
@@ -32,7 +32,7 @@ def test_real_windows_converge(dataset: str, tmp_path: Path) -> None:
     assert [w["cluster"] for w in saved["windows"]] == [w.cluster for w in summary.windows]
     for w in saved["windows"]:
         assert {"rmse_initial", "rmse_final", "iterations", "n_points", "seconds", "converged"} <= set(w)
-    georef, stats = runner._solver.final_georef()
+    georef, stats = runner.georef.final()
     assert stats["status"] == "ok" and 0.8 < georef.s < 1.25
     # The cluster members outside the windows get PnP poses (their features matched at
     # the lower member width); georeferenced, they sit as close to their GNSS fixes as
@@ -53,9 +53,9 @@ def test_real_windows_converge(dataset: str, tmp_path: Path) -> None:
 
 def test_global_adjustment_diagnosis_on_brighton(tmp_path: Path) -> None:
     """benchmarks/bench_global_ba.py's pieces on real data: the windows' tie-points, recorded
-    through ``WindowSolver.track_log`` and merged across windows, re-adjusted all at once
+    through ``WindowSolver.keep_tracks`` and merged across windows, re-adjusted all at once
     with radial distortion shared by the flight, agree better with Brighton's reference
-    cloud than the windows' own (the diagnosis in benchmarks/README.md)."""
+    cloud than the windows' own (the diagnosis in benchmarks/HISTORY.md, 2026-12-15)."""
     import dataclasses
     import importlib.util
 
@@ -64,6 +64,7 @@ def test_global_adjustment_diagnosis_on_brighton(tmp_path: Path) -> None:
     from scipy.spatial import cKDTree
 
     from zedmap_gis.bundle.final import merge_tracks
+    from zedmap_gis.bundle.flight_adjust import flight_priors
     from zedmap_gis.stages import BAProblem
 
     root = Path(__file__).resolve().parents[1]
@@ -75,25 +76,25 @@ def test_global_adjustment_diagnosis_on_brighton(tmp_path: Path) -> None:
     reg = load_registry()
     cfg = load_config(reg, None, {"input": {"images": str(images)}}, stop_after="ba")
     runner = Runner(cfg, reg, tmp_path / "out", stop_after="ba")
-    solver = runner._window_solver()
-    solver.track_log = []
+    runner.solver.keep_tracks()
     summary = runner.run(sorted(images.glob("*.JPG")))
-    assert len(solver.track_log) == len(summary.windows)
-    pts, of, op, ouv, poses = merge_tracks(solver.track_log)
-    n_window_points = sum(len(r.points) for r in solver.track_log)
+    track_log = runner.solver.chain.track_log
+    assert len(track_log) == len(summary.windows)
+    pts, of, op, ouv, poses = merge_tracks(track_log)
+    n_window_points = sum(len(r.points) for r in track_log)
     assert len(pts) < n_window_points  # points carried through the anchors are merged
     assert len(set(zip(of.tolist(), ouv[:, 0].tolist(), ouv[:, 1].tolist()))) == len(of)  # each pixel once
     assert set(poses) == {f for w in summary.windows for f in w.poses}
 
-    frames, params, cam = runner.frames, solver.params, solver._camera
-    s = solver.track_log[-1].scale[0]
+    frames, params, cam = runner.frames, runner.config.bundle, runner.flight.camera
+    s = track_log[-1].scale[0]
     cam_m = dataclasses.replace(cam, width=round(cam.width * s), height=round(cam.height * s), fx=cam.fx * s,
                                 fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5, cy=(cam.cy + 0.5) * s - 0.5)
-    priors, axes = solver._global_priors(frames, solver.track_log)  # GNSS at full weight, attitude
+    priors, axes = flight_priors(frames, track_log, runner.georef, params)  # GNSS at full weight, attitude
     problem = BAProblem(camera=cam_m, poses=dict(poses), fixed=set(), priors=priors, points=pts.copy(),
                         obs_frame=of, obs_point=op, obs_uv=(ouv + 0.5) * s - 0.5, huber_px=params.huber_px,
                         refine_intrinsics=("k1", "k2"), axis_priors=axes)
-    sol = solver.backend.solve(problem)
+    sol = runner.solver.backend.solve(problem)
     assert sol.converged and sol.rmse_final < 0.5 * sol.rmse_initial and sol.rmse_final < 0.6
 
     las = laspy.read(str(data_dir("brighton_beach") / "reference_model.laz"))

@@ -13,8 +13,8 @@ import pytest
 
 from zedmap_gis.config import load_config
 from zedmap_gis.geometry import similarity_transform
+from zedmap_gis.pipeline import Runner
 from zedmap_gis.plugins import load_registry
-from zedmap_gis.runner import Runner
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def ba_run(sim_flight, tmp_path_factory):
     out = tmp_path_factory.mktemp("ba_run")
     runner = Runner(cfg, reg, out, stop_after="ba")
     summary = runner.run(sorted(sim.images))
-    georef, stats = runner._solver.final_georef()
+    georef, stats = runner.georef.final()
     est, tru, win = [], [], []
     for w in summary.windows:
         assert not w.fallback, w.stats.message
@@ -122,7 +122,7 @@ def test_anchor_depth_metric_and_no_drift_on_a_four_strip_flight(tmp_path_factor
     out = tmp_path_factory.mktemp("ba40")
     runner = Runner(cfg, reg, out, stop_after="ba")
     summary = runner.run(sorted(sim.images))
-    georef, _ = runner._solver.final_georef()
+    georef, _ = runner.georef.final()
     est, tru, win = [], [], []
     for w in summary.windows:
         assert not w.fallback and w.stats.rmse_final <= 0.5
@@ -152,7 +152,7 @@ def test_anchor_depth_metric_and_no_drift_on_a_four_strip_flight(tmp_path_factor
 
 
 def _centre_rmse(runner: Runner, windows, sim) -> float:
-    georef, _ = runner._solver.final_georef()
+    georef, _ = runner.georef.final()
     est, tru = [], []
     for w in windows:
         for f, pose in {**w.localized, **w.poses}.items():
@@ -164,7 +164,7 @@ def _centre_rmse(runner: Runner, windows, sim) -> float:
 
 
 def test_final_adjustment_keeps_the_accuracy_and_refuses_the_depth_maps(ba_run, sim_flight, tmp_path) -> None:
-    """``bundle_adjuster.final_adjustment``: one BA over every window's tie-points after the
+    """``bundle.final_adjustment``: one BA over every window's tie-points after the
     stream; the cameras stay as accurate as the windows' (against the truth, after a
     similarity), the saved depth maps move to the refined poses, the products are fused
     again from them, and the report says what was done."""
@@ -173,7 +173,7 @@ def test_final_adjustment_keeps_the_accuracy_and_refuses_the_depth_maps(ba_run, 
     reg = load_registry()
     sim = sim_flight
     over = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv), "camera": str(sim.camera_json)},
-            "bundle_adjuster": {"final_adjustment": True}}
+            "bundle": {"final_adjustment": True}}
     cfg = load_config(reg, None, over, stop_after="all")
     out = tmp_path / "out"
     runner = Runner(cfg, reg, out, stop_after="all")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from zedmap_gis.clustering import Clusterer, ba_window, footprint, overlap_fraction
+from zedmap_gis.flight import FlightState
 from zedmap_gis.model import Attitude, CameraModel, Frame
 
 CAM = CameraModel(1000, 800, 1000.0, 1000.0, 499.5, 399.5)
@@ -73,7 +74,7 @@ def serpentine(strips: int = 3, per_strip: int = 12, step: float = 15.98, side: 
 
 
 def test_serpentine_clusters_close_on_overlap_and_on_turns() -> None:
-    cl = Clusterer(height_of=lambda f: 100.0, min_overlap=0.10)
+    cl = Clusterer(FlightState(flight_height=100.0), min_overlap=0.10)
     emitted_at = {}
     clusters = []
     for f in serpentine():
@@ -107,7 +108,7 @@ def test_turn_right_after_an_overlap_closure() -> None:
     # must not be grouped with the first frames of the next strip.
     frames = [_frame(i, 0.0, 15.98 * i, yaw=0.0) for i in range(6)]
     frames += [_frame(6 + k, 60.0, 15.98 * (5 - k), yaw=180.0) for k in range(5)]
-    cl = Clusterer(height_of=lambda f: 100.0)
+    cl = Clusterer(FlightState(flight_height=100.0))
     out = []
     for f in frames:
         out += cl.push(f)
@@ -120,7 +121,7 @@ def test_turn_right_after_an_overlap_closure() -> None:
 def test_track_heading_without_metadata() -> None:
     # No yaw in metadata: the heading comes from the track; footprints still computed.
     frames = [_frame(i, 0.0, 16.0 * i) for i in range(7)]
-    cl = Clusterer(height_of=lambda f: 100.0)
+    cl = Clusterer(FlightState(flight_height=100.0))
     out = []
     for f in frames:
         out += cl.push(f)
@@ -132,7 +133,7 @@ def test_track_heading_without_metadata() -> None:
 
 
 def test_triples_without_gnss() -> None:
-    cl = Clusterer(height_of=lambda f: None, mode="auto")
+    cl = Clusterer(FlightState(), mode="auto")
     out = []
     for i in range(8):
         f = Frame(path=Path(f"{i}.jpg"), name=f"{i}.jpg", width=10, height=10, camera=CAM, index=i)
@@ -145,7 +146,7 @@ def test_triples_without_gnss() -> None:
 
 
 def test_unknown_height_grows_to_the_cap() -> None:
-    cl = Clusterer(height_of=lambda f: None, max_frames=6)
+    cl = Clusterer(FlightState(), max_frames=6)
     out = []
     for i in range(13):
         out += cl.push(_frame(i, 0.0, 16.0 * i, yaw=0.0))
@@ -156,7 +157,7 @@ def test_unknown_height_grows_to_the_cap() -> None:
 
 def test_a_pause_maps_the_open_cluster_and_the_stream_goes_on() -> None:
     frames = serpentine(strips=2)
-    cl = Clusterer(height_of=lambda f: 100.0)
+    cl = Clusterer(FlightState(flight_height=100.0))
     out = []
     for f in frames[:7]:
         out += cl.push(f)
@@ -181,7 +182,7 @@ def test_a_pause_maps_the_open_cluster_and_the_stream_goes_on() -> None:
 
 def test_a_pause_right_after_a_closure_emits_both_clusters() -> None:
     frames = serpentine(strips=1)
-    cl = Clusterer(height_of=lambda f: 100.0)
+    cl = Clusterer(FlightState(flight_height=100.0))
     out = []
     for f in frames[:8]:
         out += cl.push(f)
@@ -192,8 +193,8 @@ def test_a_pause_right_after_a_closure_emits_both_clusters() -> None:
 
 def test_without_the_hold_clusters_are_emitted_as_they_close() -> None:
     frames = serpentine(strips=2)
-    held = Clusterer(height_of=lambda f: 100.0)
-    eager = Clusterer(height_of=lambda f: 100.0, hold_for_tail=False)
+    held = Clusterer(FlightState(flight_height=100.0))
+    eager = Clusterer(FlightState(flight_height=100.0), hold_for_tail=False)
     out_held, out_eager, emitted_at = [], [], {}
     for f in frames:
         out_held += held.push(f)
@@ -218,7 +219,7 @@ def test_after_a_pause_the_heading_comes_from_the_new_track() -> None:
     # north, and takes off again 200 m to the north-east, flying east.
     before = [_frame(i, 0.0, 16.0 * i) for i in range(4)]
     after = [_frame(4 + k, 200.0 + 16.0 * k, 300.0) for k in range(4)]
-    cl = Clusterer(height_of=lambda f: 100.0)
+    cl = Clusterer(FlightState(flight_height=100.0))
     for f in before:
         cl.push(f)
     cl.pause()
@@ -235,10 +236,10 @@ def test_after_a_pause_the_heading_comes_from_the_new_track() -> None:
 
 
 def test_live_windows_emit_every_frame_on_arrival() -> None:
-    # max_frames = 1 (zedmap --live): a first pair, then one cluster per frame, emitted by
+    # Live windows (zedmap --live): a first pair, then one cluster per frame, emitted by
     # the frame itself (hold_for_tail is ignored: a held window would wait for frames).
     frames = serpentine(strips=2)
-    cl = Clusterer(height_of=lambda f: 100.0, max_frames=1, hold_for_tail=True)
+    cl = Clusterer(FlightState(flight_height=100.0), live=True, hold_for_tail=True)
     out, emitted_at = [], {}
     for f in frames:
         for c in cl.push(f):
@@ -257,12 +258,12 @@ def test_live_windows_emit_every_frame_on_arrival() -> None:
 
 
 def test_live_windows_without_gnss_and_a_cap_of_two() -> None:
-    cl = Clusterer(height_of=lambda f: None, mode="triples", max_frames=1)
+    cl = Clusterer(FlightState(), mode="triples", live=True)
     out = []
     for i in range(5):
         out += cl.push(Frame(path=Path(f"{i}.jpg"), name=f"{i}.jpg", width=10, height=10, camera=CAM, index=i))
     assert [c.frames for c in out] == [[0, 1], [2], [3], [4]]
-    pairs = Clusterer(height_of=lambda f: 100.0, max_frames=2)
+    pairs = Clusterer(FlightState(flight_height=100.0), max_frames=2)
     got = []
     for f in serpentine(strips=1, per_strip=7):
         got += pairs.push(f)

@@ -22,9 +22,9 @@ def test_defaults_are_resolved(registry) -> None:
     d = cfg.to_dict()
     assert d["clustering"]["min_overlap"] == 0.10
     assert d["matcher"]["name"] == "sift" and d["matcher"]["max_features"] == 4000
-    assert d["matcher"]["downsample"] == 0.5
-    assert d["bundle_adjuster"]["name"] == "scipy" and d["bundle_adjuster"]["anchor_frames"] == 4
-    assert d["depth_model"]["width"] == 1024
+    assert d["matching"]["downsample"] == 0.5
+    assert d["bundle_adjuster"]["name"] == "scipy" and d["bundle"]["anchor_frames"] == 4
+    assert d["depth"]["width"] == 1024
     assert d["input"]["crs"] == "auto"
 
 
@@ -35,14 +35,14 @@ def test_toml_file_and_overrides(registry, tmp_path: Path) -> None:
         '[input]\nimages = "imgs"\ncrs = "EPSG:32633"\n'
         "[clustering]\nmin_overlap = 0.2\n"
         '[matcher]\nname = "sift"\nmax_features = 2000\n'
-        "[bundle_adjuster]\ngnss_sigma_xy = 1\n"
+        "[bundle]\ngnss_sigma_xy = 1\n"
     )
     cfg = load_config(registry, p, parse_overrides(["matcher.max_features=1500", "clustering.mode=triples"]),
                       stop_after="ba")
     assert cfg.input.images == str((tmp_path / "imgs").resolve())  # relative to the file
     assert cfg.matcher.name == "sift" and cfg.matcher.params.max_features == 1500
     assert cfg.clustering.min_overlap == 0.2 and cfg.clustering.mode == "triples"
-    assert isinstance(cfg.bundle_adjuster.params.gnss_sigma_xy, float)  # int coerced
+    assert isinstance(cfg.bundle.gnss_sigma_xy, float)  # int coerced
     out = tmp_path / "used_config.json"
     cfg.save(out)
     saved = json.loads(out.read_text())
@@ -68,8 +68,10 @@ def test_yaml_file(registry, tmp_path: Path) -> None:
         ("[clustering]\nmode = 'random'\n", "auto, overlap or triples"),
         ("[clustering]\nmax_frames = 0\n", "max_frames must be at least 1"),
         ("[input]\nuse_gnss = 'maybe'\n", "expected true or false"),
-        ("[bundle_adjuster]\nanchor_frames = 9\n", "anchor_frames must be 0 to 5"),
-        ("[bundle_adjuster]\nrefine_intrinsics = 'all'\n", "refine_intrinsics must be"),
+        ("[bundle]\nanchor_frames = 9\n", "anchor_frames must be 0 to 5"),
+        ("[bundle_adjuster]\nanchor_frames = 9\n", "anchor_frames must be 0 to 5"),  # the old place
+        ("[bundle]\nrefine_intrinsics = 'all'\n", "refine_intrinsics must be"),
+        ("[depth]\nframes = 'every'\n", "depth.frames must be one of"),
         ("[matcher\n", "cannot parse config"),
     ],
 )
@@ -89,3 +91,26 @@ def test_bad_override_syntax(registry) -> None:
 def test_missing_config_file(registry, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="config file not found"):
         load_config(registry, tmp_path / "nope.toml")
+
+
+def test_old_keys_move_to_their_core_sections_with_a_warning(registry, tmp_path: Path) -> None:
+    """Keys of the core that used to sit in plugin tables still work for one release."""
+    p = tmp_path / "old.toml"
+    p.write_text("[bundle_adjuster]\nanchor_frames = 3\nmethod = 'trf'\n"
+                 "[depth_model]\nwidth = 640\nframes = 'window'\n"
+                 "[matcher]\nmax_width = 800\nmax_features = 1000\n"
+                 "[fuser]\ndsm_cell = 0.5\n[clustering]\nmax_frames = 1\n")
+    cfg = load_config(registry, p)
+    assert cfg.bundle.anchor_frames == 3 and cfg.bundle_adjuster.params.method == "trf"
+    assert cfg.depth.width == 640 and cfg.depth.frames == "window"
+    assert cfg.matching.max_width == 800 and cfg.matcher.params.max_features == 1000
+    assert cfg.products.dsm_cell == 0.5 and cfg.clustering.live
+    assert len(cfg.deprecations) == 6
+    assert any("bundle_adjuster.anchor_frames is now bundle.anchor_frames" in m for m in cfg.deprecations)
+    saved = cfg.to_dict()
+    assert "anchor_frames" not in saved["bundle_adjuster"] and "width" not in saved["depth_model"]
+    assert "dsm_cell" not in saved["fuser"] and "max_width" not in saved["matcher"]
+    # The new place wins over the old one.
+    p.write_text("[depth]\nwidth = 512\n[depth_model]\nwidth = 640\n")
+    cfg = load_config(registry, p)
+    assert cfg.depth.width == 512 and "ignored" in cfg.deprecations[0]

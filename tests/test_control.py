@@ -12,9 +12,9 @@ from scipy.spatial.transform import Rotation
 
 from zedmap_gis.cli import main
 from zedmap_gis.config import load_config
-from zedmap_gis.control import choose_control_points, load_ground_control, spread_markers
 from zedmap_gis.errors import ConfigError, ZedmapError
 from zedmap_gis.georef import ControlObservation, GeorefObservation, estimate_similarity
+from zedmap_gis.georef.control import choose_control_points, load_ground_control, spread_markers
 from zedmap_gis.metrics import parse_gcp_list, read_poses
 from zedmap_gis.plugins import load_registry
 

@@ -44,7 +44,7 @@ from zedmap_plugins.depth.diffusion.synthetic import Scene, synthetic_request  #
 from zedmap_plugins.depth.diffusion.tiny import build_tiny_components, save_tiny_weights  # noqa: E402
 from zedmap_plugins.depth.diffusion.unguided import UnguidedDepth  # noqa: E402
 
-from zedmap_gis.config import build_dataclass  # noqa: E402
+from zedmap_gis.config import DepthConfig, build_dataclass  # noqa: E402
 from zedmap_gis.errors import ConfigError, WeightsError, ZedmapError  # noqa: E402
 from zedmap_gis.plugins import load_registry  # noqa: E402
 from zedmap_gis.stages import DepthParams, StageContext  # noqa: E402
@@ -133,11 +133,12 @@ def test_params_derive_from_depth_params_and_validate_like_config() -> None:
             assert f.default is not dataclasses.MISSING, f"{cls.__name__}.{f.name} has no default"
     assert MarigoldDCParams().depth_weights == MARIGOLD_REPO == "prs-eth/marigold-depth-v1-0"
     assert MarigoldDCParams().allow_download is False
-    assert (MarigoldDCParams().steps, MarigoldDCParams().ensemble, MarigoldDCParams().width) == (
+    assert (MarigoldDCParams().steps, MarigoldDCParams().ensemble, DepthConfig().width) == (
         10,
         5,
         1024,
     )
+    assert not hasattr(MarigoldDCParams(), "width")  # the processing width is the core's [depth]
     p = build_dataclass(MarigoldDCParams, {"steps": "12", "lr_latent": 0.1}, "depth_model")
     assert p.steps == 12 and p.lr_latent == 0.1
     with pytest.raises(ConfigError, match="valid keys"):
@@ -159,7 +160,7 @@ def test_bad_parameter_values_are_config_errors(weights_dirs) -> None:
 @pytest.mark.parametrize("name", sorted(BACKENDS))
 def test_each_backend_runs_end_to_end_on_cpu(registry, weights_dirs, name: str) -> None:
     request, _ = synthetic_request(64, 48, seed=3)
-    backend = make_backend(registry, name, weights_dirs, device="cpu", **FAST)
+    backend = make_backend(registry, name, weights_dirs, **FAST)
     dm = backend.predict(request)
 
     ref = request.reference
@@ -358,11 +359,11 @@ def test_device_selection(monkeypatch: pytest.MonkeyPatch) -> None:
         devmod.resolve_device("cuda")
     assert "CUDA" in _assert_one_line(info.value)
     with pytest.raises(ZedmapError):
-        devmod.choose_device("auto", "cuda")  # a request for CUDA without one is an error too
+        devmod.choose_device("cuda")  # a request for CUDA without one is an error too
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert devmod.resolve_device("auto") == torch.device("cuda")
-    assert devmod.choose_device("auto", "cpu") == torch.device("cuda")  # "cpu" is the default
-    assert devmod.choose_device("cpu", "cuda") == torch.device("cpu")  # explicit config wins
+    assert devmod.choose_device("auto") == torch.device("cuda")  # detected
+    assert devmod.choose_device("cpu") == torch.device("cpu")  # the request (depth.device) wins
     assert devmod.resolve_dtype("auto", torch.device("cuda")) == torch.float16
     assert devmod.resolve_dtype("auto", torch.device("cpu")) == torch.float32
 
@@ -394,7 +395,7 @@ def test_cuda_is_used_when_present_and_requested(monkeypatch: pytest.MonkeyPatch
         return RawPrediction(depth=np.full((24, 32), 50.0), spread=None)
 
     monkeypatch.setattr(MarigoldDCDepth, "run", fake_run)
-    backend = MarigoldDCDepth(MarigoldDCParams(device="auto"), None, comps)
+    backend = MarigoldDCDepth(MarigoldDCParams(), None, comps)
     request, _ = synthetic_request(32, 24, seed=0)
     request = dataclasses.replace(request, device="cuda")
     dm = backend.predict(request)

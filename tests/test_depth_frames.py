@@ -1,4 +1,4 @@
-"""Depth maps for more frames of a cluster (``depth_model.frames``), and the completeness ceiling.
+"""Depth maps for more frames of a cluster (``depth.frames``), and the completeness ceiling.
 
 The paper fuses one depth map per cluster (the middle frame); ground that
 buildings and trees hide from it stays empty. ``window`` adds the middle's
@@ -18,15 +18,15 @@ from zedmap_gis.errors import ZedmapError
 from zedmap_gis.io.cog import read_raster
 from zedmap_gis.metrics import compare_dsm
 from zedmap_gis.model import BAStats, Cluster, Pose, Raster, WindowResult
+from zedmap_gis.pipeline import Runner
 from zedmap_gis.plugins import load_registry
-from zedmap_gis.runner import Runner
 from zedmap_gis.simulate.visibility import seen_completeness
 
 
 def _run(sim, out, frames: str):
     reg = load_registry()
     over = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv), "camera": str(sim.camera_json)},
-            "depth_model": {"frames": frames}}
+            "depth": {"frames": frames}}
     cfg = load_config(reg, None, over)
     runner = Runner(cfg, reg, out)
     summary = runner.run(sorted(sim.images))
@@ -74,13 +74,13 @@ def test_depth_frames_selection() -> None:
 def test_bad_frames_value_is_a_config_error(sim_flight) -> None:
     with pytest.raises(ZedmapError, match="frames"):
         load_config(load_registry(), None, {"input": {"images": str(sim_flight.images_dir)},
-                                            "depth_model": {"frames": "every"}})
+                                            "depth": {"frames": "every"}})
     with pytest.raises(ZedmapError, match="partners"):
         load_config(load_registry(), None, {"input": {"images": str(sim_flight.images_dir)},
-                                            "depth_model": {"partners": 0}})
+                                            "depth": {"partners": 0}})
     with pytest.raises(ZedmapError, match="max_waiting"):
         load_config(load_registry(), None, {"input": {"images": str(sim_flight.images_dir)},
-                                            "depth_model": {"max_waiting": -1}})
+                                            "depth": {"max_waiting": -1}})
 
 
 def test_window_mode_fuses_every_window_frame(runs, sim_flight) -> None:
@@ -127,7 +127,7 @@ def test_more_views_fill_what_the_middle_frames_cannot_see(runs, sim_flight) -> 
 
 def test_seen_completeness_bounds(sim_flight) -> None:
     """The truth itself is complete over what is seen; an empty DSM is not."""
-    from zedmap_gis.metrics.dsm import aggregate_max
+    from zedmap_gis.metrics import aggregate_max
 
     names = sim_flight.frame_names[:3]
     truth = aggregate_max(read_raster(sim_flight.dsm), 0.2)

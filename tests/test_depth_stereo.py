@@ -47,7 +47,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> SimFlight:
 
 @pytest.fixture(scope="module")
 def params() -> StereoParams:
-    return StereoParams(width=WIDTH)
+    return StereoParams()  # the processing width (WIDTH) is the requests'
 
 
 @pytest.fixture(scope="module")
@@ -268,8 +268,8 @@ def test_real_toledo_agrees_with_ba_anchors(tmp_path: Path) -> None:
 
     from zedmap_gis.config import load_config
     from zedmap_gis.depth import build_request
+    from zedmap_gis.pipeline import Runner
     from zedmap_gis.plugins import load_registry
-    from zedmap_gis.runner import Runner
 
     images = tmp_path / "images"
     images.mkdir()
@@ -281,7 +281,7 @@ def test_real_toledo_agrees_with_ba_anchors(tmp_path: Path) -> None:
     runner.run(sorted(images.iterdir()))
     windows = {w.cluster: w for w in runner.windows if not w.fallback and w.anchors is not None}
     assert windows, "the bundle adjustment produced no window with anchors"
-    backend = StereoDepth(StereoParams(width=WIDTH))
+    backend = StereoDepth(StereoParams())
     for cluster in runner.clusters:
         if cluster.id not in windows:
             continue

@@ -18,7 +18,8 @@ ZEDMAP = str(Path(sys.executable).with_name("zedmap"))
 
 def test_example_config_validates() -> None:
     cfg = load_config(load_registry(), EXAMPLES / "run_config.toml")
-    assert cfg.matcher.name == "sift" and cfg.bundle_adjuster.params.anchor_frames == 4
+    assert cfg.matcher.name == "sift" and cfg.bundle.anchor_frames == 4
+    assert not cfg.deprecations  # the example uses the current layout
     assert cfg.products.writers == ["cog", "laz", "geojson", "poses", "report"]
 
 

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 from zedmap_gis.config import load_config
+from zedmap_gis.pipeline import Runner
 from zedmap_gis.plugins import load_registry
-from zedmap_gis.runner import Runner
 
 
 def _depth_maps(sim, out, executor: str) -> dict[int, np.ndarray]:
     reg = load_registry()
     over = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv), "camera": str(sim.camera_json)},
-            "depth_model": {"width": 320}, "executor": {"name": executor, "workers": 2}}
+            "depth": {"width": 320}, "executor": {"name": executor, "workers": 2}}
     cfg = load_config(reg, None, over, stop_after="depth")
     runner = Runner(cfg, reg, out, stop_after="depth")
     summary = runner.run(sorted(sim.images))

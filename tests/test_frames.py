@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from synthetic_images import write_jpeg
 
-from zedmap_gis.crs import GeoConverter, resolve_crs, utm_epsg
 from zedmap_gis.errors import FrameError, ZedmapError
 from zedmap_gis.frames import read_camera_file, read_frame, read_gnss_csv, resolve_camera
 from zedmap_gis.frames.exif import parse_dji_xmp
 from zedmap_gis.frames.gnss_csv import write_gnss_csv
 from zedmap_gis.frames.intrinsics import camera_from_exif, write_camera_file
+from zedmap_gis.georef.crs import GeoConverter, resolve_crs, utm_epsg
 from zedmap_gis.model import CameraModel, GnssFix
 
 

@@ -56,7 +56,6 @@ from zedmap_gis.products.grid import Grid
 from zedmap_gis.products.ortho import true_ortho
 from zedmap_gis.products.preview import PREVIEW_FILES, PreviewMosaic, build_preview, write_previews
 from zedmap_gis.products.visibility import visibility_filter
-from zedmap_gis.runner import Runner
 from zedmap_gis.stages import StageContext
 
 try:
@@ -939,61 +938,59 @@ def test_runner_preview_hook(tmp_path: Path) -> None:
     """The runner writes previews every ``preview_every`` fused maps, only in live mode, one at a time,
     and after one the next waits as long as that one took (a pause's does not). The preview
     thread is replaced by a direct call here; test_preview_thread runs the real one."""
+    from zedmap_gis.pipeline.fusion import Fusion
+    from zedmap_gis.pipeline.previews import LivePreviews
+    from zedmap_gis.pipeline.scheduler import MapCounts
+
     views = box_views(3, 15.0, 128, Similarity())
     registry = load_registry()
     fuser = registry.create("fuser", "tsdf", registry.get("fuser", "tsdf").impl.params_type(), None)
     events: list[str] = []
-    fake = SimpleNamespace(
-        config=SimpleNamespace(products=SimpleNamespace(preview_every=2, dsm_cell=0.0)),
-        live_previews=False, stages={"fuser": fuser}, _depth_records=[], _previews_done=0, _maps_done=0,
-        _preview_at=None, _maps_previewed=0, _finished=False, _preview_not_before=0.0,
-        _count_lock=threading.Lock(), _preview_lock=threading.Lock(), _preview_mosaic=None,
-        _fuse_lock=threading.Lock(), _solver=None, out_dir=tmp_path,
-        local_frame=LocalFrame(crs=None, origin=np.zeros(3), georeferenced=False, metric=True),
-        log=lambda event, **kw: events.append(event), timer=SimpleNamespace(add=lambda *a, **k: None),
-    )
-    fake._write_previews = lambda: Runner._write_previews(fake)
-    fake._start_preview = lambda: Runner._preview_job(fake)
-    fake._maybe_write_previews = lambda: Runner._maybe_write_previews(fake)
+    counts = MapCounts()
+    lf = LocalFrame(crs=None, origin=np.zeros(3), georeferenced=False, metric=True)
+    previews = LivePreviews(tmp_path, Fusion(lambda: fuser), counts, lambda: None, lambda: lf,
+                            SimpleNamespace(products=SimpleNamespace(preview_every=2, dsm_cell=0.0)),
+                            log=lambda event, **kw: events.append(event))
+    previews._start = previews._job  # no preview thread
     for v in views:
         fuser.integrate(v)
-        fake._maps_done += 1
-        Runner._maybe_write_previews(fake)
+        counts.done += 1
+        previews.maybe_write()
         assert not (tmp_path / "preview_dsm.tif").exists()  # not live: nothing written
-    fake.live_previews = True
-    fake._maps_done = 1
-    Runner._maybe_write_previews(fake)
+    previews.enabled = True
+    counts.done = 1
+    previews.maybe_write()
     assert not (tmp_path / "preview_dsm.tif").exists()  # 1 < preview_every
-    fake._maps_done = 2
-    with fake._preview_lock:  # another thread is writing one: this one leaves it
-        Runner._maybe_write_previews(fake)
+    counts.done = 2
+    with previews.lock:  # another thread is writing one: this one leaves it
+        previews.maybe_write()
     assert not (tmp_path / "preview_dsm.tif").exists()
-    Runner._maybe_write_previews(fake)
+    previews.maybe_write()
     assert (tmp_path / "preview_dsm.tif").is_file() and (tmp_path / "preview_ortho.tif").is_file()
     assert events == ["preview_written"]
-    Runner._maybe_write_previews(fake)  # same count: no rewrite
+    previews.maybe_write()  # same count: no rewrite
     assert events == ["preview_written"]
     # A pause asked for a preview once 3 maps are fused, though 3 // preview_every is still 1.
-    fake._preview_at = 3
-    Runner._maybe_write_previews(fake)
+    previews.due_at = 3
+    previews.maybe_write()
     assert events == ["preview_written"]  # the third map is not fused yet
-    fake._maps_done = 3
-    Runner._maybe_write_previews(fake)
-    assert events == ["preview_written"] * 2 and fake._preview_at is None
-    Runner._maybe_write_previews(fake)
+    counts.done = 3
+    previews.maybe_write()
+    assert events == ["preview_written"] * 2 and previews.due_at is None
+    previews.maybe_write()
     assert events == ["preview_written"] * 2
     # Due by count, but the last preview ended less than PREVIEW_REST times its duration ago: it waits.
-    fake._maps_done = 4
-    assert fake._preview_not_before > time.monotonic()
-    Runner._maybe_write_previews(fake)
+    counts.done = 4
+    assert previews.not_before > time.monotonic()
+    previews.maybe_write()
     assert events == ["preview_written"] * 2
-    fake._preview_not_before = time.monotonic() - 1.0
-    Runner._maybe_write_previews(fake)
+    previews.not_before = time.monotonic() - 1.0
+    previews.maybe_write()
     assert events == ["preview_written"] * 3
-    assert not fake._preview_lock.locked()
-    fake._finished = True  # the run writes its products: no more previews
-    fake._maps_done, fake._preview_not_before = 6, 0.0
-    Runner._maybe_write_previews(fake)
+    assert not previews.lock.locked()
+    previews.finished = True  # the run writes its products: no more previews
+    counts.done, previews.not_before = 6, 0.0
+    previews.maybe_write()
     assert events == ["preview_written"] * 3
 
 
@@ -1001,6 +998,9 @@ def test_preview_thread_lets_the_fusing_thread_go_on(tmp_path: Path) -> None:
     """A due preview is written on the runner's preview thread: the thread that fused the map
     returns at once; one that comes due meanwhile is left to that thread; the run waits for
     it before writing its products."""
+    from zedmap_gis.pipeline.previews import LivePreviews
+    from zedmap_gis.pipeline.scheduler import MapCounts
+
     started, release = threading.Event(), threading.Event()
     events: list[str] = []
 
@@ -1009,25 +1009,21 @@ def test_preview_thread_lets_the_fusing_thread_go_on(tmp_path: Path) -> None:
         release.wait(10)
         events.append(threading.current_thread().name)
 
-    fake = SimpleNamespace(
-        config=SimpleNamespace(products=SimpleNamespace(preview_every=1)), live_previews=True,
-        stages={"fuser": object()}, _finished=False, _previews_done=0, _maps_done=1, _preview_at=None,
-        _maps_previewed=0, _preview_not_before=0.0, _count_lock=threading.Lock(),
-        _preview_lock=threading.Lock(), _preview_thread=None, _write_previews=slow_preview,
-    )
-    fake._start_preview = lambda: Runner._start_preview(fake)
-    fake._preview_job = lambda: Runner._preview_job(fake)
-    fake._maybe_write_previews = lambda: Runner._maybe_write_previews(fake)
+    counts = MapCounts(done=1)
+    previews = LivePreviews(tmp_path, object(), counts, lambda: None, lambda: None,
+                            SimpleNamespace(products=SimpleNamespace(preview_every=1)), log=lambda event, **kw: None)
+    previews.enabled = True
+    previews._write = slow_preview
     t = time.monotonic()
-    Runner._maybe_write_previews(fake)
+    previews.maybe_write()
     assert started.wait(5) and time.monotonic() - t < 5  # returned while the preview runs
-    fake._maps_done = 2
-    Runner._maybe_write_previews(fake)  # being written: left to the preview thread
+    counts.done = 2
+    previews.maybe_write()  # being written: left to the preview thread
     assert events == []
     release.set()
-    Runner._stop_previews(fake)
+    previews.stop()
     assert events and all(name.startswith("zedmap-preview") for name in events)
-    assert not fake._preview_lock.locked()
+    assert not previews.lock.locked()
 
 
 def test_plugins_registered() -> None:

@@ -1,4 +1,4 @@
-"""Live windows (``zedmap run/watch --live``, ``clustering.max_frames = 1``) on the simulated flight.
+"""Live windows (``zedmap run/watch --live``, ``clustering.live``) on the simulated flight.
 
 Every frame after a first pair is a cluster of its own: bundle-adjusted
 with the previous windows' last frames held fixed, then given a depth map
@@ -21,8 +21,8 @@ from zedmap_gis.commands.demo import pose_accuracy
 from zedmap_gis.config import load_config
 from zedmap_gis.io.cog import read_raster
 from zedmap_gis.metrics import compare_dsm
+from zedmap_gis.pipeline import Runner
 from zedmap_gis.plugins import load_registry
-from zedmap_gis.runner import Runner
 
 
 def _run(sim, out, clustering: dict):
@@ -36,7 +36,7 @@ def _run(sim, out, clustering: dict):
 @pytest.fixture(scope="module")
 def live_and_default(sim_flight, tmp_path_factory):
     return {
-        "live": _run(sim_flight, tmp_path_factory.mktemp("live"), {"max_frames": 1, "hold_for_tail": False}),
+        "live": _run(sim_flight, tmp_path_factory.mktemp("live"), {"live": True}),
         "default": _run(sim_flight, tmp_path_factory.mktemp("default"), {}),
     }
 
@@ -77,7 +77,7 @@ def test_live_flag_sets_single_frame_clusters(tmp_path, sim_flight) -> None:
            "--live", "--stop-after", "clusters", "--progress", "none", "-q"]
     subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
     used = json.loads((out / "used_config.json").read_text())
-    assert used["clustering"]["max_frames"] == 1 and used["clustering"]["hold_for_tail"] is False
+    assert used["clustering"]["live"] is True
     footprints = json.loads((out / "clusters.geojson").read_text())["features"]
     cluster_of = [f["properties"]["cluster"] for f in sorted(footprints, key=lambda f: f["properties"]["index"])]
     assert cluster_of == [0, *range(len(sim_flight.images) - 1)]
@@ -92,7 +92,7 @@ def test_live_windows_on_toledo_leave_no_deep_outliers(tmp_path) -> None:
     # unconfirmed by an anchor, once put 3 568 of the DSM's 388 764 cells (0.9 %) more than
     # 10 m below its 10th percentile, some 70 m below; with DepthRequest.min_views 2 none.
     reg = load_registry()
-    over = {"input": {"images": str(TOLEDO)}, "clustering": {"max_frames": 1, "hold_for_tail": False}}
+    over = {"input": {"images": str(TOLEDO)}, "clustering": {"live": True}}
     summary = Runner(load_config(reg, None, over), reg, tmp_path).run(sorted(TOLEDO.iterdir()))
     assert len(summary.clusters) >= 20
     dsm = read_raster(tmp_path / "dsm.tif", band=1)
@@ -112,20 +112,20 @@ def test_watch_live_sheds_waiting_depth_maps_and_run_live_does_not(tmp_path, sim
     args = p.parse_args([str(sim_flight.images_dir), "-o", str(tmp_path), "--live"])
     reg = load_registry()
     # A batch run feeds frames as fast as it can read them: skipping would drop most maps.
-    assert config_from_args(args, reg, source="folder").depth_model.params.max_waiting == 0
-    assert config_from_args(args, reg, source="watch").depth_model.params.max_waiting == 1
+    assert config_from_args(args, reg, source="folder").depth.max_waiting == 0
+    assert config_from_args(args, reg, source="watch").depth.max_waiting == 1
     args = p.parse_args([str(sim_flight.images_dir), "-o", str(tmp_path)])
-    assert config_from_args(args, reg, source="watch").depth_model.params.max_waiting == 0
+    assert config_from_args(args, reg, source="watch").depth.max_waiting == 0
 
 
 def test_shedding_skips_the_oldest_waiting_maps_never_the_newest_or_a_running_one() -> None:
-    import threading
     from concurrent.futures import Future
-    from types import SimpleNamespace
 
+    from zedmap_gis.config import DepthConfig
     from zedmap_gis.model import Cluster
+    from zedmap_gis.pipeline.scheduler import DepthModelRef, DepthScheduler
 
-    def fake_runner(limit: int, states: list[str], arrived: float | None = 10.0):
+    def scheduler_with(limit: int, states: list[str], arrived: float | None = 10.0):
         # Cluster i's frame arrived at time i, the newest one's at ``arrived``.
         futures = []
         for i, state in enumerate(states):
@@ -136,34 +136,34 @@ def test_shedding_skips_the_oldest_waiting_maps_never_the_newest_or_a_running_on
                 fut.set_result({"cluster": i})
             futures.append((Cluster(id=i, frames=[i], window=[i], middle=i), fut))
         logged = []
-        runner = SimpleNamespace(
-            config=SimpleNamespace(depth_model=SimpleNamespace(params=SimpleNamespace(max_waiting=limit))),
-            _futures=futures, _depth_skipped=[], _count_lock=threading.Lock(), _maps_submitted=len(states),
-            _arrived={} if arrived is None else {**{i: float(i) for i in range(len(states) - 1)},
-                                                 len(states) - 1: arrived},
-            log=lambda event, **f: logged.append((event, f)))
-        Runner._shed_waiting_depth(runner, futures[-1][0])
-        return runner, futures, logged
+        scheduler = DepthScheduler(None, DepthModelRef("stereo", None), DepthConfig(max_waiting=limit), {}, None,
+                                Path("."), log=lambda event, **f: logged.append((event, f)))
+        scheduler.pending = list(futures)
+        scheduler.counts.submitted = len(states)
+        if arrived is not None:
+            scheduler.arrived = {**{i: float(i) for i in range(len(states) - 1)}, len(states) - 1: arrived}
+        scheduler.shed(futures[-1][0])
+        return scheduler, futures, logged
 
     # One running, three waiting (the newest last): with room for one, the two older ones go.
-    runner, futures, logged = fake_runner(1, ["done", "running", "waiting", "waiting", "waiting"])
-    assert [c.id for c, _ in runner._futures] == [0, 1, 4]
+    scheduler, futures, logged = scheduler_with(1, ["done", "running", "waiting", "waiting", "waiting"])
+    assert [c.id for c, _ in scheduler.pending] == [0, 1, 4]
     assert futures[2][1].cancelled() and futures[3][1].cancelled()
     assert not futures[1][1].cancelled() and not futures[4][1].cancelled()
-    assert [r["cluster"] for r in runner._depth_skipped] == [2, 3]
-    assert all(r["superseded_by"] == 4 for r in runner._depth_skipped)
+    assert [r["cluster"] for r in scheduler.skipped] == [2, 3]
+    assert all(r["superseded_by"] == 4 for r in scheduler.skipped)
     assert [e for e, _ in logged] == ["depth_skipped", "depth_skipped"]
-    assert runner._maps_submitted == 3
+    assert scheduler.counts.submitted == 3
     # Room for two: only the oldest waiting one goes; 0 turns shedding off.
-    runner, _, _ = fake_runner(2, ["running", "waiting", "waiting", "waiting"])
-    assert [c.id for c, _ in runner._futures] == [0, 2, 3]
-    runner, _, logged = fake_runner(0, ["running", "waiting", "waiting", "waiting"])
-    assert len(runner._futures) == 4 and not logged
+    scheduler, _, _ = scheduler_with(2, ["running", "waiting", "waiting", "waiting"])
+    assert [c.id for c, _ in scheduler.pending] == [0, 2, 3]
+    scheduler, _, logged = scheduler_with(0, ["running", "waiting", "waiting", "waiting"])
+    assert len(scheduler.pending) == 4 and not logged
     # Not behind a live stream: the newest frame was there as early as the waiting ones
     # (a folder full before the watch began), or its arrival is unknown (a batch run).
-    runner, _, logged = fake_runner(1, ["running", "waiting", "waiting", "waiting"], arrived=1.5)
-    assert [c.id for c, _ in runner._futures] == [0, 2, 3] and len(logged) == 1  # only frame 1 came before
-    runner, _, logged = fake_runner(1, ["running", "waiting", "waiting", "waiting"], arrived=1.0)
-    assert len(runner._futures) == 4 and not logged
-    runner, _, logged = fake_runner(1, ["running", "waiting", "waiting", "waiting"], arrived=None)
-    assert len(runner._futures) == 4 and not logged
+    scheduler, _, logged = scheduler_with(1, ["running", "waiting", "waiting", "waiting"], arrived=1.5)
+    assert [c.id for c, _ in scheduler.pending] == [0, 2, 3] and len(logged) == 1  # only frame 1 came before
+    scheduler, _, logged = scheduler_with(1, ["running", "waiting", "waiting", "waiting"], arrived=1.0)
+    assert len(scheduler.pending) == 4 and not logged
+    scheduler, _, logged = scheduler_with(1, ["running", "waiting", "waiting", "waiting"], arrived=None)
+    assert len(scheduler.pending) == 4 and not logged

@@ -26,7 +26,7 @@ from zedmap_plugins.matchers.orb import OrbMatcher, OrbParams
 from zedmap_plugins.matchers.sift import SiftMatcher, SiftParams
 from zedmap_plugins.matchers.spread import cell_counts, fair_cap, select_spread
 
-from zedmap_gis.config import build_dataclass
+from zedmap_gis.config import MatchingConfig, build_dataclass
 from zedmap_gis.frames import read_camera_file, read_frame, resolve_camera
 from zedmap_gis.geometry import rotation_from_ypr
 from zedmap_gis.matching import (
@@ -334,8 +334,8 @@ def test_build_tracks_union_find_and_consistency() -> None:
 def test_feature_store_computes_each_frame_once(tmp_path: Path) -> None:
     frames = write_crops(tmp_path, 5)
     cam = CameraModel(640, 480, 600.0, 600.0, 319.5, 239.5)
-    counter = CountingMatcher(OrbMatcher(OrbParams(max_features=800, downsample=0.5, min_width=0)))
-    store = FeatureStore(counter, counter.inner.params)
+    counter = CountingMatcher(OrbMatcher(OrbParams(max_features=800)))
+    store = FeatureStore(counter, MatchingConfig(downsample=0.5, min_width=0))
     tr1, pairs1, timings = match_window(store, counter, frames[0:3], cam, 1.0, min_inliers=20)
     tr2, _, _ = match_window(store, counter, frames[1:4], cam, 1.0, min_inliers=20)
     assert sorted(counter.calls) == [0, 1, 2, 3]
@@ -364,8 +364,8 @@ def test_feature_store_computes_each_frame_once(tmp_path: Path) -> None:
 
 def test_feature_store_is_thread_safe(tmp_path: Path) -> None:
     frames = write_crops(tmp_path, 3)
-    counter = CountingMatcher(SiftMatcher(SiftParams(max_features=300, downsample=0.5, min_width=0)), 0.1)
-    store = FeatureStore(counter, counter.inner.params)
+    counter = CountingMatcher(SiftMatcher(SiftParams(max_features=300)), 0.1)
+    store = FeatureStore(counter, MatchingConfig(downsample=0.5, min_width=0))
     results: list[Features] = []
     errors: list[BaseException] = []
 
@@ -433,7 +433,7 @@ def test_feature_store_keypoints_exact_in_full_resolution(
     else:
         cv2.imwrite(str(path), img8)
     frame = Frame(path=path, name=path.name, width=w, height=h, index=0)
-    store = FeatureStore(BlobMatcher(), MatcherParams(downsample=downsample, min_width=0))
+    store = FeatureStore(BlobMatcher(), MatchingConfig(downsample=downsample, min_width=0))
     feats = store.get(frame)
     dist, _ = cKDTree(centres).query(feats.keypoints)
     assert len(feats.keypoints) == len(centres)
@@ -444,7 +444,7 @@ def test_feature_store_keypoints_exact_in_full_resolution(
     assert np.all(feats.colors[:, 0] > 100)  # sampled on the bright blobs
     # A frame that only needs a PnP pose can be matched narrower (``max_width``); its
     # keypoints are still full-resolution pixels, and a cached frame stays as it is.
-    capped = FeatureStore(BlobMatcher(), MatcherParams(downsample=downsample, min_width=0))
+    capped = FeatureStore(BlobMatcher(), MatchingConfig(downsample=downsample, min_width=0))
     cap = store.matching_width(frame) - 40
     small = capped.get(frame, max_width=cap)
     assert capped.scale_of(0) == pytest.approx(cap / w, rel=0.01) and store.scale_of(0) > capped.scale_of(0)
@@ -486,8 +486,8 @@ def real_window(site: str, name: str, start: int | None = None) -> tuple:
     if key not in _WINDOWS:
         frames, cam = real_frames(site, start)
         cls, params = MATCHERS[name]
-        m = cls(params(downsample=DS, min_width=0))
-        store = FeatureStore(m, m.params)
+        m = cls(params())
+        store = FeatureStore(m, MatchingConfig(downsample=DS, min_width=0))
         tracks, pairs, _ = match_window(store, m, frames, cam, threshold_px=1.0)
         _WINDOWS[key] = (frames, cam, store, tracks, pairs)
     return _WINDOWS[key]
@@ -611,7 +611,7 @@ def test_simulated_frames_recover_true_relative_poses(name: str, tmp_path_factor
     camera = read_camera_file(out / "camera.json")  # true intrinsics, with distortion
     cls, params = MATCHERS[name]
     m = cls(params())  # the pipeline's defaults: half resolution
-    store = FeatureStore(m, m.params)
+    store = FeatureStore(m, MatchingConfig())
     tracks, pairs, _ = match_window(store, m, frames, camera, threshold_px=1.0)
     for (a, b), p in pairs.items():
         ta, tb = truth[frames[a].name], truth[frames[b].name]
@@ -635,7 +635,7 @@ def test_simulated_frames_recover_true_relative_poses(name: str, tmp_path_factor
 def test_camera_is_rescaled_to_frame_size(tmp_path: Path) -> None:
     frames = write_crops(tmp_path, 2)
     m = OrbMatcher(OrbParams(max_features=600))
-    store = FeatureStore(m, m.params)
+    store = FeatureStore(m, MatchingConfig())
     cam_big = CameraModel(1280, 960, 1200.0, 1200.0, 639.5, 479.5)
     _, pairs, _ = match_window(store, m, frames, cam_big, 1.0, min_inliers=20)
     assert pairs[(0, 1)].ok
@@ -649,8 +649,7 @@ def test_matching_width_is_clamped_between_min_and_max_width(tmp_path: Path) -> 
     from zedmap_gis.model import Frame
 
     def width(frame_w: int, **kw: float) -> int:
-        params = OrbParams(**kw)
-        store = FeatureStore(OrbMatcher(params), params)
+        store = FeatureStore(OrbMatcher(OrbParams()), MatchingConfig(**kw))
         frame = Frame(path=tmp_path / "x.jpg", name="x.jpg", width=frame_w, height=frame_w * 3 // 4, index=0)
         return store.matching_width(frame)
 

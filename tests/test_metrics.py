@@ -18,6 +18,8 @@ from zedmap_gis.metrics import (
     compare_dsm,
     dsm_quality,
     evaluate_markers,
+    hull_mask,
+    local_std,
     nmad,
     parse_gcp_list,
     perfect_dsm,
@@ -25,7 +27,6 @@ from zedmap_gis.metrics import (
     separation_errors,
 )
 from zedmap_gis.metrics.cloud import subsample
-from zedmap_gis.metrics.dsm import hull_mask, local_std
 from zedmap_gis.metrics.markers import PoseSet, triangulate
 from zedmap_gis.model import BAStats, Cluster, Frame, LocalFrame, PointCloud, Pose, Products, Raster, WindowResult
 
@@ -310,14 +311,15 @@ def test_column_reference_counts_every_column_a_cell_overlaps():
         assert floor["aligned"]["rmse"] == 0.0
     # The path that moves the reference by an alignment gives the same cells: unmoved, and
     # moved by a shift onto a grid shifted by as much.
-    from zedmap_gis.metrics.dsm import _grid_of, _reference_on_grid
+    from zedmap_gis.metrics.reference import reference_on_grid
+    from zedmap_gis.products.grid import Grid
 
-    grid = _grid_of(est.transform, est.data.shape)
-    moved_grid = _grid_of(Affine.translation(0.06, -0.04) @ est.transform, est.data.shape)
+    grid = Grid.from_transform(est.transform, est.data.shape)
+    moved_grid = Grid.from_transform(Affine.translation(0.06, -0.04) @ est.transform, est.data.shape)
     for surface in ("points", "columns"):
-        fast = _reference_on_grid(ref, grid, surface=surface)
-        same = _reference_on_grid(ref, grid, lambda x, y, z: (x, y, z), surface)
-        moved = _reference_on_grid(ref, moved_grid, lambda x, y, z: (x + 0.06, y - 0.04, z), surface)
+        fast = reference_on_grid(ref, grid, surface=surface)
+        same = reference_on_grid(ref, grid, lambda x, y, z: (x, y, z), surface)
+        moved = reference_on_grid(ref, moved_grid, lambda x, y, z: (x + 0.06, y - 0.04, z), surface)
         np.testing.assert_array_equal(same, fast)
         np.testing.assert_array_equal(moved, fast)
     with pytest.raises(ZedmapError, match="reference surface"):

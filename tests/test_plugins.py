@@ -124,7 +124,7 @@ def test_thirdparty_depth_backend_is_found_and_runs(thirdparty: Path) -> None:
     assert "plane" in reg.names("depth_model")
     item = next(i for i in reg.describe()["depth_model"] if i["name"] == "plane")
     assert item["package"] == "zedmap-plane-depth" and item["version"] == "0.1"
-    assert item["params"]["iterations"] == 3 and item["params"]["width"] == 1024
+    assert item["params"] == {"iterations": 3}  # only what the plugin reads (width is the core's [depth])
     backend = reg.create("depth_model", "plane", reg.get("depth_model", "plane").impl.params_type(), None)
     out = backend.predict(_request())
     assert out.depth.shape == (48, 64)

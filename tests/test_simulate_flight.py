@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from zedmap_gis.cli import main
-from zedmap_gis.crs import GeoConverter, resolve_crs
 from zedmap_gis.frames import read_camera_file, read_frame, read_gnss_csv
 from zedmap_gis.frames.intrinsics import camera_from_exif
 from zedmap_gis.geometry import rotation_from_ypr, ypr_from_rotation
+from zedmap_gis.georef.crs import GeoConverter, resolve_crs
 from zedmap_gis.io import read_raster
 from zedmap_gis.simulate import SimParams, simulate
 from zedmap_gis.simulate import materials as M  # noqa: N812

@@ -22,12 +22,12 @@ frames that may never come.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from shapely.geometry import Polygon
 
+from .flight import FlightState
 from .geometry import rotation_from_ypr
 from .model import CameraModel, Cluster, Frame
 
@@ -101,41 +101,36 @@ class FootprintInput:
     roll: float
 
 
-HeightFn = Callable[[Frame], "float | None"]
-
-
 class Clusterer:
     """Streaming clusterer. Feed frames with :meth:`push`; call :meth:`flush` at the end.
 
-    ``height_of(frame)`` returns the frame's height above ground in metres
-    (or ``None`` if unknown yet); ``heading_offset`` (degrees) is added to
-    headings derived from the flight track for frames without a heading in
-    their metadata (the camera's yaw relative to the direction of travel,
-    learned from bundle adjustment; 0 assumes the image top faces forward).
+    ``flight`` gives each frame's height above ground (metres) and heading
+    (:class:`~zedmap_gis.flight.FlightState`; bundle adjustment fills in the
+    ground level and the camera's yaw relative to the direction of travel).
     ``hold_for_tail`` (default) holds an overlap closure until the next cluster
     has three frames, so that a strip's short tail can join it; without it,
     every cluster is emitted as it closes. ``max_frames`` caps a cluster's
-    length; below 3 the clusters are *live windows* (never held): with 1,
-    every frame after a first pair is emitted as its own cluster on arrival.
+    length (below 3 clusters are never held). ``live``: live windows, every
+    frame after a first pair is emitted as its own cluster on arrival.
     """
 
     def __init__(
         self,
-        height_of: HeightFn,
+        flight: FlightState,
         min_overlap: float = 0.10,
         mode: str = "auto",
         max_frames: int = 15,
         max_turn_deg: float = 45.0,
         hold_for_tail: bool = True,
+        live: bool = False,
     ) -> None:
-        self.height_of = height_of
+        self.flight = flight
         self.min_overlap = min_overlap
         self.mode = mode
-        self.max_frames = max(1, max_frames)
+        self.max_frames = 1 if live else max(1, max_frames)
         self.max_turn_deg = max_turn_deg
         self.hold_for_tail = hold_for_tail
         self._cluster_dir: np.ndarray | None = None
-        self.heading_offset = 0.0
         self._open: list[Frame] = []
         self._first_fp: Polygon | None = None
         self._fps: dict[int, Polygon] = {}
@@ -146,23 +141,12 @@ class Clusterer:
         self._next_id = 0
 
     # -- geometry ---------------------------------------------------------
-    def _heading(self, frame: Frame, prev: Frame | None, nxt: Frame | None) -> float | None:
-        if frame.heading is not None:
-            return frame.heading
-        a, b = (prev, frame) if prev is not None else (frame, nxt)
-        if a is None or b is None or a.position is None or b.position is None:
-            return None
-        d = np.asarray(b.position[:2]) - np.asarray(a.position[:2])
-        if np.hypot(*d) < 1e-3:
-            return None
-        return float(np.degrees(np.arctan2(d[0], d[1])) + self.heading_offset) % 360.0
-
     def frame_footprint(self, frame: Frame, prev: Frame | None, nxt: Frame | None = None) -> Polygon | None:
         """Footprint of ``frame`` or ``None`` when position/height/heading are unknown."""
         if frame.position is None or frame.camera is None:
             return None
-        h = self.height_of(frame)
-        yaw = self._heading(frame, prev, nxt)
+        h = self.flight.height_above_ground(frame)
+        yaw = self.flight.heading(frame, prev, nxt)
         if h is None or h <= 0 or yaw is None:
             return None
         pitch, roll = -90.0, 0.0
@@ -173,6 +157,10 @@ class Clusterer:
         return footprint(frame.position, h, frame.camera, yaw, pitch, roll)
 
     # -- stream -----------------------------------------------------------
+    def uses_footprints(self, frame: Frame) -> bool:
+        """Whether ``frame`` is clustered by footprint overlap (it then needs a height above ground)."""
+        return self._use_overlap(frame)
+
     def _use_overlap(self, frame: Frame) -> bool:
         if self.mode == "triples":
             return False
@@ -336,9 +324,9 @@ class Clusterer:
         return self._at_cap(out)
 
     def _cap(self) -> int:
-        """The length at which the open cluster closes. With live windows of one frame
-        (``max_frames = 1``) the first cluster still takes two: a window of one
-        frame needs the pose anchors of an earlier one."""
+        """The length at which the open cluster closes. With live windows (a cap of one
+        frame) the first cluster still takes two: a window of one frame needs the pose
+        anchors of an earlier one."""
         return self.max_frames if self._next_id > 0 else max(2, self.max_frames)
 
     def _at_cap(self, out: list[Cluster]) -> list[Cluster]:

@@ -1,6 +1,6 @@
 """Depth requests for the depth-model stage, and depth maps on disk.
 
-The middle frame of a cluster (or, with ``depth_model.frames``, each of the
+The middle frame of a cluster (or, with ``depth.frames``, each of the
 window's or the cluster's frames) and its stereo neighbours are loaded at the
 processing width with the refined camera scaled to match; the frame's
 anchors are scaled to the same pixel grid.
@@ -14,6 +14,7 @@ import numpy as np
 
 from .errors import ZedmapError
 from .frames import load_rgb
+from .io.atomic import atomic_path
 from .model import CameraModel, Cluster, DepthMap, DepthRequest, Frame, Pose, View, WindowResult
 
 
@@ -58,7 +59,7 @@ def make_view(frame: Frame, camera: CameraModel, pose: Pose, width: int) -> View
 def depth_frames(cluster: Cluster, result: WindowResult, mode: str = "middle") -> list[int]:
     """The frames of ``cluster`` that get a depth map, the middle first.
 
-    ``mode`` (:attr:`zedmap_gis.stages.DepthParams.frames`): ``"middle"``;
+    ``mode`` (``depth.frames``, :class:`~zedmap_gis.config.DepthConfig`): ``"middle"``;
     ``"window"`` adds the middle's bundle-adjusted neighbours; ``"all"`` every
     other member with a pose (PnP-localized). Frames without a pose are left out.
     """
@@ -157,9 +158,8 @@ def min_views(reference: int, neighbours: list[int]) -> int:
     (a live window's frame against its pose anchors), else 1.
 
     Such a frame's leading part is seen by one neighbour at most, so its stereo there has
-    no second opinion (on Toledo's live run, depths seen by one pair were 52 % of those
-    more than 10 m below the ground, filled ones 47 %); the next frames' depth maps see
-    that part again.
+    no second opinion; the next frames' depth maps see that part again
+    (docs/tuning.md#depth).
     """
     return 2 if len(neighbours) >= 2 and all(f < reference for f in neighbours) else 1
 
@@ -167,25 +167,24 @@ def min_views(reference: int, neighbours: list[int]) -> int:
 def save_depth(path: Path, depth: DepthMap) -> None:
     """Write a depth map (+ camera, pose, image) as ``.npz``, atomically.
 
-    Uncompressed: zlib on a 1024 px depth map and image costs about a second,
-    more than the depth map takes to compute; these are work files.
+    Uncompressed: these are work files, and zlib would cost more time than
+    the depth map takes to compute.
     """
-    tmp = path.with_name(path.stem + ".tmp.npz")
     cam = depth.camera
-    np.savez(
-        tmp,
-        frame=depth.frame,
-        cluster=depth.cluster,
-        depth=depth.depth.astype(np.float32),
-        confidence=depth.confidence.astype(np.float32),
-        camera=np.array([cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy,
-                         cam.k1, cam.k2, cam.p1, cam.p2, cam.k3]),
-        R=depth.pose.R,
-        C=depth.pose.C,
-        image=depth.image if depth.image is not None else np.zeros((0, 0, 3), np.uint8),
-        backend=np.array(depth.backend),
-    )
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        np.savez(
+            tmp,
+            frame=depth.frame,
+            cluster=depth.cluster,
+            depth=depth.depth.astype(np.float32),
+            confidence=depth.confidence.astype(np.float32),
+            camera=np.array([cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy,
+                             cam.k1, cam.k2, cam.p1, cam.p2, cam.k3]),
+            R=depth.pose.R,
+            C=depth.pose.C,
+            image=depth.image if depth.image is not None else np.zeros((0, 0, 3), np.uint8),
+            backend=np.array(depth.backend),
+        )
 
 
 def load_depth(path: Path) -> DepthMap:

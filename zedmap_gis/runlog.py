@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .io.atomic import _clean
+from .io import json_ready
 
 logger = logging.getLogger("zedmap_gis")
 
@@ -34,7 +34,7 @@ class RunLog:
         # The record's own keys win; a field named like one of them keeps a prefix.
         fields = {(f"field_{k}" if k in ("t", "event") else k): v for k, v in fields.items()}
         record = {"t": round(time.monotonic() - self.t0, 4), "event": event, **fields}
-        record = _clean(record)
+        record = json_ready(record)
         with self._lock:
             self.events.append(record)
             if self._fh is not None:

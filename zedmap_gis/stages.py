@@ -21,6 +21,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from .config.sections import INTRINSIC_NAMES
 from .model import (
     Anchors,
     CameraModel,
@@ -55,171 +56,37 @@ class FrameSourceParams:
 
 @dataclass
 class MatcherParams:
-    """Feature extraction and matching.
+    """Feature extraction and matching (the matcher's own settings; the image copy it
+    works on is the core's ``[matching]`` section).
 
-    ``max_features`` per frame; ``downsample`` the scale of the copy features
-    are extracted on (0.5 = half size, as in the paper), ``max_width`` a cap on
-    that copy's width in pixels (0 = none; default 1024: large frames match on a
-    smaller copy), ``min_width`` a floor on it (never more than the frame's own
-    width; 0 = none, the paper's plain half. The paper halves ~2000 px frames;
-    for frames of about 1000 px, 1024 keeps the tie-point precision the pose
-    chain lives on: on the 1024 px simulator it makes camera centres about 3x
-    more accurate, for about 2x the matching time); ``ratio`` Lowe's ratio-test threshold; ``grid`` cells per
-    image side for spreading features.
+    ``max_features`` per frame; ``ratio`` Lowe's ratio-test threshold; ``grid``
+    cells per image side for spreading features.
     """
 
     max_features: int = 4000
-    downsample: float = 0.5
-    max_width: int = 1024
-    min_width: int = 0
     ratio: float = 0.8
     grid: int = 8
 
 
-# Camera parameters a bundle adjustment may estimate (BAProblem.refine_intrinsics): the focal
-# length (one scale for fx and fy), the principal point and the Brown distortion coefficients.
-INTRINSIC_NAMES = ("f", "k1", "k2", "cx", "cy", "p1", "p2", "k3")
-
-
 @dataclass
 class BundleParams:
-    """Window bundle adjustment.
-
-    ``huber_px`` the Huber threshold on reprojection residuals (pixels at the
-    matching resolution); ``gnss_sigma_xy`` / ``gnss_sigma_z`` the camera-centre
-    prior sigmas (metres); ``anchor_frames`` how many already adjusted frames
-    stay fixed (the newest, then the nearest: side neighbours on the previous
-    strip). The carried tie-points are then re-adjusted, and 4 anchors keep
-    80-frame 8-strip simulated flights from drifting (last cluster 1.9 / 2.4 cm
-    against 4.7 / 4.1 cm with 2). ``held_anchor_frames`` caps that number while the focal
-    length is refined (EXIF-guessed intrinsics), where the carried tie-points
-    stay fixed: there 2 (one, the paper's, lost two windows over Brighton's
-    canopy when matching at 600 px; 4 raised Toledo's reprojection error and
-    time); ``max_iterations`` the solver's limit;
-    ``refine_intrinsics`` one of ``"auto"`` (refine focal and radial distortion
-    when the intrinsics were guessed from EXIF), ``"none"``, ``"radial"`` or
-    ``"focal+radial"``; ``anchored_prior_factor`` multiplies the GNSS sigmas in
-    windows anchored to the previous one (the fixed frames and carried
-    tie-points already fix scale and orientation there, GNSS then only limits
-    drift; 0 drops the priors in anchored windows); ``localize_members`` gives
-    the cluster's frames outside the window a pose by PnP on the window's
-    tie-points (their GNSS fixes then also enter the georeference), their
-    features matched at a width of at most ``member_width`` pixels (0 = the
-    window frames' matching width): only a PnP pose needs them;
-    ``gimbal_sigma_deg`` the trust in the reported gimbal attitude (the
-    gravity direction that fixes the reconstruction's tilt) and
-    ``nadir_sigma_deg`` the assumed spread around straight down for frames
-    without attitude metadata. ``final_adjustment``: once the stream has
-    ended, adjust every window's tie-points and frames together, with GNSS
-    priors at full weight and radial distortion shared by the flight, then
-    re-fuse the depth maps with the refined poses
-    (:mod:`zedmap_gis.bundle.final`); skipped beyond ``final_max_frames``
-    adjusted frames. ``final_intrinsics``: the intrinsics it refines, shared
-    by the flight, when the windows refine theirs (``refine_intrinsics``, by
-    default for intrinsics guessed from EXIF): a comma-separated subset of
-    ``k1, k2, k3, cx, cy, p1, p2`` (the focal length is left out on purpose:
-    over flat ground it trades against the height above ground). With the
-    first window held fixed, the principal point cannot move far from the one
-    the windows assumed; ``zedmap calibrate`` estimates it with a free gauge.
-    """
-
-    huber_px: float = 1.5
-    gnss_sigma_xy: float = 2.0
-    gnss_sigma_z: float = 3.0
-    anchor_frames: int = 4
-    held_anchor_frames: int = 2
-    max_iterations: int = 100
-    refine_intrinsics: str = "auto"
-    max_reprojection_px: float = 2.0
-    min_triangulation_deg: float = 2.0
-    min_inliers: int = 50
-    anchored_prior_factor: float = 10.0
-    localize_members: bool = True
-    member_width: int = 640
-    gimbal_sigma_deg: float = 0.5
-    nadir_sigma_deg: float = 3.0
-    final_adjustment: bool = False
-    final_max_frames: int = 500
-    final_intrinsics: str = "k1,k2"
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.anchor_frames <= 5:
-            raise ValueError(f"anchor_frames must be 0 to 5, not {self.anchor_frames}")
-        if not 0 <= self.held_anchor_frames <= 5:
-            raise ValueError(f"held_anchor_frames must be 0 to 5, not {self.held_anchor_frames}")
-        if self.refine_intrinsics not in ("auto", "none", "radial", "focal+radial"):
-            raise ValueError("refine_intrinsics must be auto, none, radial or focal+radial")
-        bad = [n for n in self.final_intrinsics.replace(" ", "").split(",")
-               if n and n not in INTRINSIC_NAMES]
-        if bad:
-            raise ValueError(f"final_intrinsics: unknown intrinsics {bad}; choose from k1, k2, k3, cx, cy, p1, p2")
-        if self.final_max_frames < 3:
-            raise ValueError(f"final_max_frames must be at least 3, not {self.final_max_frames}")
-        if self.member_width < 0:
-            raise ValueError(f"member_width must be 0 or positive pixels, not {self.member_width}")
-        if min(self.huber_px, self.gnss_sigma_xy, self.gnss_sigma_z, self.gimbal_sigma_deg,
-               self.nadir_sigma_deg, self.max_reprojection_px) <= 0:
-            raise ValueError("huber_px, GNSS/attitude sigmas and max_reprojection_px must be positive")
-
-
-DEPTH_FRAMES = ("middle", "window", "all")
+    """Parameters of a bundle-adjustment backend (its own solver options). The window
+    settings (Huber threshold, priors, anchors) are the core's ``[bundle]`` section and
+    reach the backend through :class:`BAProblem`."""
 
 
 @dataclass
 class DepthParams:
-    """Dense depth. ``width`` the processing width (pixels); ``device`` one of
-    ``"auto"``, ``"cpu"``, ``"cuda"``; ``seed`` for stochastic backends.
-
-    ``frames``: which frames of a cluster get a depth map (each fused on its
-    own): ``"middle"`` (the paper's: the middle frame only), ``"window"``
-    (the middle and its two bundle-adjusted neighbours) or ``"all"`` (also
-    the cluster's other members, posed by PnP on the window's tie-points).
-    More views fill the ground that buildings and trees hide from the middle
-    frame, at one depth map (and fusion) per extra frame.
-
-    ``partners``: how many posed frames the middle frame's depth is made
-    against (its stereo neighbours): its two bundle-adjusted neighbours, then
-    the cluster's other members nearest in the stream (posed by PnP on the
-    window's tie-points), then the pose anchors. More partners give each
-    pixel more opinions, at one more stereo pair each.
-
-    ``max_waiting``: load shedding for streams (0 = off, the default; ``zedmap
-    watch --live`` sets 1). When a new depth map is handed to the executor and
-    more than this many earlier ones still wait for it (not started), the
-    oldest waiting ones are skipped (logged ``depth_skipped``, counted in the
-    run summary): the map stays current with the drone on a machine that is
-    too slow for every frame. Only maps of frames that arrived before the new
-    frame are skipped (the run is behind a live stream): a batch run, or a
-    watch of a folder that was full before it began, maps every frame. Meant
-    for live windows, where consecutive depth maps overlap by most of a frame
-    and the newer map covers the skipped one's ground; with the paper's
-    clusters a skipped map leaves a gap.
-    """
-
-    width: int = 1024
-    device: str = "auto"
-    seed: int = 0
-    frames: str = "middle"
-    partners: int = 2
-    max_waiting: int = 0
-
-    def __post_init__(self) -> None:
-        if self.frames not in DEPTH_FRAMES:
-            raise ValueError(f"frames must be one of {', '.join(DEPTH_FRAMES)}, not {self.frames!r}")
-        if self.partners < 1:
-            raise ValueError(f"partners must be at least 1, not {self.partners}")
-        if self.max_waiting < 0:
-            raise ValueError(f"max_waiting must be 0 (off) or more, not {self.max_waiting}")
+    """Parameters of a depth model (its own options). The processing width, device,
+    seed and the frames that get a depth map are the core's ``[depth]`` section and
+    reach the model through :class:`~zedmap_gis.model.DepthRequest`."""
 
 
 @dataclass
 class FuserParams:
-    """Fusion. ``voxel_size`` in metres (0 = derived from the ground sampling
-    distance); ``dsm_cell`` the DSM cell size in metres (0 = about twice the
-    working GSD)."""
+    """Fusion. ``voxel_size`` in metres (0 = derived from the ground sampling distance)."""
 
     voxel_size: float = 0.0
-    dsm_cell: float = 0.0
 
 
 @dataclass
@@ -324,7 +191,7 @@ class StageContext:
 class StreamPause:
     """The marker a live frame source yields when its stream pauses: no new frame has come
     (and none is being written) for a while. The runner then maps the frames so far
-    (:meth:`zedmap_gis.runner.Runner.pause`) instead of waiting for frames that may never
+    (:meth:`zedmap_gis.pipeline.Runner.pause`) instead of waiting for frames that may never
     come. Use the one instance :data:`PAUSE`."""
 
     def __repr__(self) -> str:
@@ -453,7 +320,16 @@ class Writer(Protocol):
 
 @runtime_checkable
 class Executor(Protocol):
-    """Runs per-cluster tasks; ``submit`` returns a future-like object with ``result()``."""
+    """Runs per-cluster tasks; ``submit`` returns a future-like object with ``result()``.
+
+    ``in_process``: true when tasks run in this process (threads, inline) and may
+    use the run's own objects, so a task makes its depth map and fuses it; false
+    for workers in other processes or machines, which get a self-contained task
+    (:func:`zedmap_gis.tasks.predict_depth`) and return the depth map, fused by
+    the runner.
+    """
+
+    in_process: bool
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Any: ...
 
@@ -467,6 +343,7 @@ def anchors_in(anchors: Anchors, camera: CameraModel, full_width: int) -> Anchor
 
 __all__ = [
     "BASE_PARAMS",
+    "INTRINSIC_NAMES",
     "PAUSE",
     "STAGES",
     "BAProblem",

@@ -161,7 +161,7 @@ def solve_schur_lm(problem: BAProblem) -> BASolution:
             Ja[:, :, 6 * n_cam:] = J["intr"]
         Jb = J["point"]
         wr = w[:, None] * r
-        # The normal equations' blocks as BLAS products (einsum's generic loops were 2 % of a run).
+        # The normal equations' blocks as BLAS products (faster than einsum's generic loops).
         wJa = w[:, None, None] * Ja
         Ja2 = Ja.reshape(-1, na)
         U = wJa.reshape(-1, na).T @ Ja2

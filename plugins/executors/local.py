@@ -19,6 +19,8 @@ from zedmap_gis.stages import ExecutorParams, Implementation
 class SerialExecutor:
     """Runs each task at once, in the caller's thread (deterministic, easiest to debug)."""
 
+    in_process = True
+
     def __init__(self, params: ExecutorParams, context: Any = None) -> None:
         self.params = params
 
@@ -36,6 +38,8 @@ class SerialExecutor:
 
 class ThreadExecutor:
     """A thread pool of ``workers`` threads (0 = one per CPU core)."""
+
+    in_process = True
 
     def __init__(self, params: ExecutorParams, context: Any = None) -> None:
         workers = params.workers if params.workers > 0 else (os.cpu_count() or 1)

@@ -86,7 +86,8 @@ class TSDFParams(FuserParams):
     that support it (``"sample"``: the best one only; ``"none"``: the fused
     points themselves), see
     :mod:`zedmap_gis.products.visibility`: it removes the TSDF's bevels behind
-    roof edges and its voxel-lattice overhang at edges.
+    roof edges and its voxel-lattice overhang at edges. Why the defaults:
+    ``docs/tuning.md#fuser-tsdf``.
     """
 
     voxel_gsd_factor: float = 1.5
@@ -201,7 +202,7 @@ class TSDFFuser:
         import open3d.core as o3c
 
         if not isinstance(params, TSDFParams):
-            params = TSDFParams(voxel_size=params.voxel_size, dsm_cell=params.dsm_cell)
+            params = TSDFParams(voxel_size=params.voxel_size)
         self.params = params
         self._o3d, self._o3c = o3d, o3c
         self._device = o3c.Device(params.device)

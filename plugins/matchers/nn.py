@@ -9,19 +9,10 @@ product (NumPy's ``@``), in row blocks so that memory stays bounded:
 
 Why not ``cv2.BFMatcher.knnMatch`` or FLANN: the mutual check needs both
 directions, which ``knnMatch`` computes twice (and returns as Python
-objects), while one BLAS product gives both exactly. Measured on two Brighton
-frames at half resolution (4000 x 4000 descriptors; single-threaded CPU time,
-ratio test + mutual check included):
-
-* SIFT (128 floats): this module 62 ms, FLANN KD-trees 161 ms (approximate),
-  BFMatcher 553 ms;
-* ORB (256 bits): this module 105 ms, BFMatcher 170 ms, FLANN LSH 58 ms.
-
-FLANN's LSH is faster for ORB but approximate and randomised (its hash
-tables come from a process-wide random state: the same pair matched twice in
-one process gives different matches); exact, repeatable matches are worth
-the 50 ms per pair. With two threads the BLAS product
-roughly halves its time.
+objects), while one BLAS product gives both exactly. FLANN's LSH is faster
+for ORB but approximate and randomised (its hash tables come from a
+process-wide random state: the same pair matched twice in one process gives
+different matches). Timings: ``docs/tuning.md#matcher-sift-orb``.
 """
 
 from __future__ import annotations

@@ -35,6 +35,7 @@ class SiftParams(MatcherParams):
     the grid quota picks the strongest per cell); ``edge_threshold`` the
     edge-response limit; ``octave_layers`` and ``sigma`` the scale space;
     ``root_sift`` stores RootSIFT descriptors (else plain SIFT, L2-normalised).
+    See ``docs/tuning.md#matcher-sift-orb``.
     """
 
     contrast_threshold: float = 0.01
@@ -64,7 +65,7 @@ class SiftMatcher:
         every keypoint by +0.25 pixel from the pixel-centre convention; the
         offset removes it (checked by mirroring an image). OpenCV's
         ``enable_precise_upscale`` avoids the shift too, but its smoother
-        doubling gave 5-15 % fewer matches on the Toledo and Brighton frames.
+        doubling gives fewer matches (``docs/tuning.md#matcher-sift-orb``).
         """
         p = self.params
         sift = cv2.SIFT_create(

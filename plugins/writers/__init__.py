@@ -1,2 +1,3 @@
 """Product writers (stage ``writer``): ``cog`` (DSM, count, true ortho), ``laz`` (dense
-cloud), ``geojson`` (cameras and clusters). Each module registers itself."""
+cloud), ``geojson`` (cameras, clusters, markers), ``poses`` (``poses.json``) and ``report``
+(``report.json`` + ``report.html``). Each module registers itself."""

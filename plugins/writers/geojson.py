@@ -21,10 +21,15 @@ from typing import Any
 
 from zedmap_gis.errors import ZedmapError
 from zedmap_gis.hookspecs import hookimpl
-from zedmap_gis.io.atomic import write_json_atomic
-from zedmap_gis.io.geojson import cameras_features, write_clusters_geojson, write_markers_geojson
+from zedmap_gis.io import write_json_atomic
+from zedmap_gis.io.geojson import cameras_features, feature_collection, write_clusters_geojson, write_markers_geojson
 from zedmap_gis.model import Products
 from zedmap_gis.stages import Implementation, WriterParams
+
+from .poses import evaluate_run_markers, markers_list
+
+# Frame status values of cameras.geojson (see zedmap_gis.products.cameras).
+STATUS_VALUES = ("window", "anchor", "localized", "fallback", "member", "unused")
 
 
 class GeojsonWriter:
@@ -48,15 +53,9 @@ class GeojsonWriter:
                 out[name] = {"reference": ref[name].tolist(), "role": role, "n_views": rec.get("n_views"),
                              "dx": rec.get("dx"), "dy": rec.get("dy"), "dz": rec.get("dz"),
                              "reprojection_px": rec.get("reprojection_px"), "note": rec.get("reason")}
-        cfg = getattr(self.context, "config", None) or {}
-        path = (cfg.get("input") or {}).get("markers")
+        path = markers_list(self.context)
         if path and products.frame.georeferenced:  # else the markers' coordinates are not the run's
-            from zedmap_gis.metrics import evaluate_markers, parse_gcp_list
-            from zedmap_gis.metrics.markers import pose_set_from_document
-
-            from .poses import poses_document
-
-            ev = evaluate_markers(parse_gcp_list(path), pose_set_from_document(poses_document(products)))
+            ev = evaluate_run_markers(products, path)
             for name, rec in ev["markers"].items():
                 if rec["status"] == "control" and name in out:
                     continue  # its fit residual is already there
@@ -91,18 +90,8 @@ class GeojsonWriter:
                 props["pose_source"] = "gnss/metadata (window failed)"
             else:
                 props["pose_source"] = "none (gnss position)"
-        collection = {
-            "type": "FeatureCollection",
-            "name": "cameras",
-            "zedmap": {
-                "project_crs": frame.crs,
-                "origin": frame.origin.tolist(),
-                "georeferenced": bool(frame.georeferenced),
-                "metric": bool(frame.metric),
-                "status_values": ["window", "anchor", "localized", "fallback", "member", "unused"],
-            },
-            "features": feats,
-        }
+        collection = feature_collection(feats, "cameras", frame, metric=bool(frame.metric),
+                                        status_values=list(STATUS_VALUES))
         cams = write_json_atomic(out_dir / "cameras.geojson", collection)
         clus = write_clusters_geojson(out_dir / "clusters.geojson", products.clusters, frames, frame)
         written = [cams, clus]

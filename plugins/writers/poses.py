@@ -14,7 +14,7 @@ One record per frame that has a final pose::
      "ground_control": ["GCP03", ...]}   # markers the georeference was fitted to
 
 ``zedmap evaluate --markers GCP_LIST --run OUT`` reads it
-(:func:`zedmap_gis.metrics.markers.read_poses`) and leaves the
+(:func:`zedmap_gis.metrics.read_poses`) and leaves the
 ``ground_control`` markers out of paper Eq. 4 (they are not independent checks).
 """
 
@@ -27,7 +27,7 @@ import numpy as np
 
 from zedmap_gis.geometry import ypr_from_rotation
 from zedmap_gis.hookspecs import hookimpl
-from zedmap_gis.io.atomic import write_json_atomic
+from zedmap_gis.io import write_json_atomic
 from zedmap_gis.model import CameraModel, Frame, Products
 from zedmap_gis.products.cameras import window_cameras
 from zedmap_gis.stages import Implementation, WriterParams
@@ -94,6 +94,23 @@ def poses_document(products: Products) -> dict[str, Any]:
         "ground_control": sorted(((products.report.get("georef") or {}).get("control") or {}).get("names") or []),
         "frames": records,
     }
+
+
+def markers_list(context: Any) -> str | None:
+    """The run's markers GCP list (``input.markers`` of the stage context's config), or None."""
+    cfg = getattr(context, "config", None) or {}
+    return (cfg.get("input") or {}).get("markers") or None
+
+
+def evaluate_run_markers(products: Products, gcp_path: str | Path, min_separation: float = 1.0) -> dict[str, Any]:
+    """Paper Eq. 4 on the run's final poses (:func:`zedmap_gis.metrics.evaluate_markers` of the
+    GCP list at ``gcp_path`` against :func:`poses_document`); ``min_separation`` in metres."""
+    from zedmap_gis.metrics import evaluate_markers, parse_gcp_list
+    from zedmap_gis.metrics.markers import pose_set_from_document
+
+    gcp = parse_gcp_list(gcp_path)
+    poses = pose_set_from_document(poses_document(products))
+    return evaluate_markers(gcp, poses, min_separation=min_separation)
 
 
 class PosesWriter:

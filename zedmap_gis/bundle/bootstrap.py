@@ -13,13 +13,35 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..matching import match_window
+from ..flight import FlightState
+from ..matching import FeatureStore, match_window
 from ..model import CameraModel, Frame, Pose
 from .triangulate import triangulate_tracks
 
 
+def estimate_ground(flight: FlightState, store: FeatureStore, frames: dict[int, Frame], frame: Frame,
+                    log: Callable[..., None]) -> None:
+    """Try once, when ``frame`` needs it (:meth:`FlightState.needs_ground`), to set the flight's
+    ground level from the first earlier frame with GNSS and ``frame``; logs the outcome."""
+    if not flight.needs_ground(frame):
+        return
+    others = [f for f in frames.values() if f.position is not None and f.index != frame.index]
+    if not others:
+        return
+    flight.ground_tried = True
+    z = ground_from_pair(store, others[0], frame, flight.camera, log)
+    if z is not None:
+        flight.ground_z = z
+        log("ground_estimate", source="two-view", ground_z=z)
+    else:
+        log("warning", level="warning", message=(
+            "could not estimate the height above ground from the first frames: clusters "
+            "grow to their length cap until bundle adjustment gives the ground level "
+            "(give --flight-height to avoid this)"))
+
+
 def ground_from_pair(
-    store: object,
+    store: FeatureStore,
     a: Frame,
     b: Frame,
     camera: CameraModel | None,

@@ -1,4 +1,4 @@
-"""One global bundle adjustment after the stream ends (``bundle_adjuster.final_adjustment``).
+"""One global bundle adjustment over every window's tie-points (``bundle.final_adjustment``).
 
 The windows (paper 3.2) adjust three frames at a time, chained by fixed pose
 anchors, and refine the radial distortion of each window on its own few
@@ -6,14 +6,14 @@ views. Once the stream has ended, every window's tie-points are adjusted
 together: the points that share an observation (the same pixel of the same
 frame) are merged, every adjusted frame gets its GNSS prior at full weight
 (the windows divide it by ``anchored_prior_factor``) and its attitude prior,
-and the intrinsics (``bundle_adjuster.final_intrinsics``, radial distortion by
+and the intrinsics (``bundle.final_intrinsics``, radial distortion by
 default) are shared by the whole flight when they were guessed. With a free
 gauge (``zedmap calibrate``), the same adjustment self-calibrates the camera,
 principal point and tangential distortion included: a three-frame window
 cannot separate the principal point from its tilt, the whole flight can, and
-a serpentine one best (opposite headings shift the ground opposite ways). The focal length is left alone: over flat
-ground it trades against the height above ground, and a global refinement
-drives it far off (Toledo: 1405 -> 1043 px; see benchmarks/README.md).
+a serpentine one best (opposite headings shift the ground opposite ways). The
+focal length is left alone: over flat ground it trades against the height
+above ground (docs/tuning.md#bundle).
 
 Units: model-frame metres for poses and points (world-to-camera rotations,
 camera centres), full-resolution pixels for observations; the problem itself
@@ -31,6 +31,7 @@ import numpy as np
 
 from ..model import CameraModel, Pose
 from ..stages import BAProblem, BundleAdjuster
+from .problem import matching_camera
 
 
 @dataclass
@@ -150,10 +151,7 @@ def adjust_globally(
     if len(points) < 10 or len(poses) < 3:
         return None
     sx, sy = (float(v) for v in log[-1].scale)
-    cam_m = dataclasses.replace(
-        camera, width=int(round(camera.width * sx)), height=int(round(camera.height * sy)),
-        fx=camera.fx * sx, fy=camera.fy * sy, cx=(camera.cx + 0.5) * sx - 0.5, cy=(camera.cy + 0.5) * sy - 0.5,
-    )
+    cam_m = matching_camera(camera, sx, sy)
     uv_m = np.column_stack([(ouv[:, 0] + 0.5) * sx - 0.5, (ouv[:, 1] + 0.5) * sy - 0.5])
     problem = BAProblem(
         camera=cam_m, poses=dict(poses), fixed=set(fixed or ()), priors={f: p for f, p in priors.items() if f in poses},

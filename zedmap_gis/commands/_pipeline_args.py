@@ -17,16 +17,16 @@ STAGE_FLAGS = (
     ("--fuser", "fuser", "name", str, "depth-map fuser"),
     ("--executor", "executor", "name", str, "executor for depth/fusion tasks"),
     ("--workers", "executor", "workers", int, "executor threads/processes"),
-    ("--width", "depth_model", "width", int, "processing width of the depth model (pixels)"),
-    ("--device", "depth_model", "device", str, "depth device: auto, cpu or cuda"),
-    ("--depth-frames", "depth_model", "frames", str, "frames given a depth map: middle (the paper), window or all"),
+    ("--width", "depth", "width", int, "processing width of the depth model (pixels)"),
+    ("--device", "depth", "device", str, "depth device: auto, cpu or cuda"),
+    ("--depth-frames", "depth", "frames", str, "frames given a depth map: middle (the paper), window or all"),
     ("--features", "matcher", "max_features", int, "features per frame"),
-    ("--match-scale", "matcher", "downsample", float, "scale of the image used for features (0.5 = half)"),
-    ("--match-width", "matcher", "max_width", int, "cap on the width of the image used for features (pixels)"),
-    ("--match-min-width", "matcher", "min_width", int, "floor on the width of the image used for features (pixels)"),
+    ("--match-scale", "matching", "downsample", float, "scale of the image used for features (0.5 = half)"),
+    ("--match-width", "matching", "max_width", int, "cap on the width of the image used for features (pixels)"),
+    ("--match-min-width", "matching", "min_width", int, "floor on the width of the image used for features (pixels)"),
     ("--dsm-cell", "products", "dsm_cell", float, "DSM cell size in metres (0 = about 2 x GSD)"),
     ("--min-overlap", "clustering", "min_overlap", float, "footprint overlap that closes a cluster"),
-    ("--max-frames", "clustering", "max_frames", int, "longest cluster in frames (1 = live windows, see --live)"),
+    ("--max-frames", "clustering", "max_frames", int, "longest cluster in frames"),
     ("--crs", "input", "crs", str, "output CRS: auto (UTM zone of the first fix) or e.g. EPSG:32633"),
     ("--flight-height", "input", "flight_height", float, "height above ground in metres"),
     ("--gnss", "input", "gnss", str, "GNSS CSV (image, lat, lon, alt[, yaw]) overriding EXIF"),
@@ -45,7 +45,7 @@ def add_pipeline_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("-c", "--config", type=Path, help="config file (TOML, YAML or JSON)")
     p.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-        help="override any config value, e.g. --set depth_model.width=512 (repeatable)",
+        help="override any config value, e.g. --set depth.width=512 (repeatable)",
     )
     g = p.add_argument_group("stages and their main parameters")
     for flag, _section, _key, typ, help_text in STAGE_FLAGS:
@@ -55,9 +55,9 @@ def add_pipeline_args(p: argparse.ArgumentParser) -> None:
         "--live", action="store_true",
         help="live windows for the lowest latency: every frame is bundle-adjusted against the frames "
              "before it (held fixed) and mapped as soon as it arrives, instead of waiting for its "
-             "cluster to close (clustering.max_frames = 1; a depth map per frame, about twice the CPU time; "
+             "cluster to close (clustering.live = true; a depth map per frame, about twice the CPU time; "
              "with zedmap watch, a depth map still waiting when a newer one comes is skipped: "
-             "depth_model.max_waiting = 1)",
+             "depth.max_waiting = 1)",
     )
     g.add_argument(
         "--stop-after", choices=("clusters", "ba", "depth", "all"), default="all",
@@ -77,12 +77,10 @@ def config_from_args(args: argparse.Namespace, registry: Registry, source: str) 
     if args.no_gnss:
         over.setdefault("input", {})["use_gnss"] = False
     if args.live:
-        clu = over.setdefault("clustering", {})
-        clu.setdefault("max_frames", 1)
-        clu.setdefault("hold_for_tail", False)
+        over.setdefault("clustering", {}).setdefault("live", True)
         if source == "watch":
             # Real time: a depth map that waits while a newer one comes is skipped.
-            over.setdefault("depth_model", {}).setdefault("max_waiting", 1)
+            over.setdefault("depth", {}).setdefault("max_waiting", 1)
     over.setdefault("input", {})["images"] = str(Path(args.images).resolve())
     over.setdefault("frame_source", {}).setdefault("name", source)
     cfg = load_config(registry, args.config, over, stop_after=args.stop_after)
@@ -106,6 +104,6 @@ def print_summary(summary: Any, quiet: bool) -> None:
                   f"reprojection RMSE {min(rm):.2f}-{max(rm):.2f} px, {len(failed)} fell back to GNSS")
     if summary.depth_skipped:
         print(f"zedmap: {len(summary.depth_skipped)} depth map(s) skipped to keep up with the stream "
-              f"(depth_model.max_waiting; newer maps cover their ground)")
+              f"(depth.max_waiting; newer maps cover their ground)")
     for key, path in summary.products.items():
         print(f"  {key:<22} {path}")

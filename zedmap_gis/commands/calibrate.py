@@ -26,9 +26,9 @@ from ..errors import ZedmapError
 from ..frames.intrinsics import write_camera_file
 from ..georef import GeorefObservation, estimate_similarity
 from ..io.atomic import atomic_path, write_json_atomic
+from ..pipeline import Runner
 from ..plugins import load_registry
 from ..progress import Progress
-from ..runner import Runner
 from ..stages import INTRINSIC_NAMES as ALLOWED
 from ._pipeline_args import add_pipeline_args, config_from_args
 
@@ -58,13 +58,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
 
 def _gnss_agreement(poses: dict[int, Any], runner: Runner) -> dict[str, float]:
     """RMSE (metres) of the camera centres against GNSS after the georeferencing similarity."""
-    solver = runner._solver
+    georef = runner.georef
     obs = []
     for f, p in poses.items():
-        a, s_a = solver._prior_axis(runner.frames[f])
+        a, s_a = georef.axis_prior(runner.frames[f])
         obs.append(GeorefObservation(center_model=p.C.copy(), gnss_world=runner.frames[f].position,
                                      axis_model=p.R[2].copy(), axis_prior=a, axis_sigma=s_a))
-    _, st = estimate_similarity(obs, solver.params.gnss_sigma_xy, solver.params.gnss_sigma_z)
+    _, st = estimate_similarity(obs, georef.sigma_xy, georef.sigma_z)
     return {k: st[k] for k in ("rmse_xy_m", "rmse_z_m") if k in st}
 
 
@@ -82,18 +82,17 @@ def calibrate_flight(
     src = registry.create("frame_source", cfg.frame_source.name, cfg.frame_source.params, None)
     paths = list(src.paths(args.images))
     runner = Runner(cfg, registry, out, progress=progress, stop_after="ba")
-    solver = runner._window_solver()
-    solver.track_log = []
+    runner.solver.keep_tracks()
     summary = runner.run(paths, total=sum(1 for p in paths if isinstance(p, Path)))
     windows = [w for w in summary.windows if not w.fallback]
-    if not windows or solver._camera is None:
+    if not windows or runner.flight.camera is None:
         raise ZedmapError("no bundle-adjustment window succeeded: nothing to calibrate from", args.images)
     if sum(f.position is not None for f in runner.frames.values()) < 3:
         raise ZedmapError("calibration needs GNSS positions on at least three frames", args.images)
     progress.message("zedmap: adjusting every window together, with the intrinsics free")
     t = time.monotonic()
-    before_cam = solver._camera
-    result = solver.calibrate(runner.frames, refine)
+    before_cam = runner.flight.camera
+    result = runner.solver.calibrate(runner.frames, refine)
     if result is None:
         raise ZedmapError("the calibration did not converge below the windows' reprojection error", args.images)
     cam = result.camera  # full resolution, as the solver's camera

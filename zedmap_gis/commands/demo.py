@@ -14,9 +14,9 @@ from ..config import load_config
 from ..errors import ZedmapError
 from ..geometry import similarity_transform
 from ..io import read_raster, write_json_atomic
+from ..pipeline import Runner
 from ..plugins import load_registry
 from ..progress import Progress
-from ..runner import Runner
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -50,7 +50,7 @@ def adjusted_centres(runner: Runner, truth: dict[str, Any]) -> tuple[np.ndarray,
     """Camera centres each window placed (bundle-adjusted or PnP-localized; anchors and
     fallback windows left out), georeferenced into the CRS (metres), next to the true
     centres ``truth[name]`` and the window's cluster id: arrays (N, 3), (N, 3), (N,)."""
-    georef, _ = runner.final_georef()
+    georef = runner.final_georef().similarity
     est, tru, cluster = [], [], []
     for w in runner.windows:
         if w.fallback:
@@ -111,7 +111,7 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         camera=str(sim.camera_json), markers=str(sim.gcp_list),
     )
     if args.control:
-        from ..control import choose_control_points
+        from ..georef.control import choose_control_points
 
         gcp = parse_gcp_list(sim.gcp_list)
         refs = gcp.markers

@@ -244,7 +244,7 @@ def evaluate(args: argparse.Namespace, progress: Progress | None = None) -> dict
 
 def _floor(dsm: Any, ref: Any, args: argparse.Namespace, area: Any) -> dict[str, Any]:
     """The same comparison for a flawless DSM on the estimate's grid and cells
-    (:func:`~zedmap_gis.metrics.dsm.perfect_dsm`): the error the comparison itself
+    (:func:`~zedmap_gis.metrics.perfect_dsm`): the error the comparison itself
     leaves. Zero when the reference is finer and aggregated onto the estimate's
     lattice; otherwise the cells that straddle height steps, interpolated across them."""
     from ..metrics import compare_dsm, perfect_dsm
@@ -350,13 +350,13 @@ def format_table(res: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace, progress: Progress) -> int:
-    from ..io.atomic import _clean, write_json_atomic
+    from ..io import json_ready, write_json_atomic
 
     res = evaluate(args, progress)
     if args.output:
         write_json_atomic(args.output, res)
     if args.json:
-        json.dump(_clean(res), sys.stdout, indent=2, allow_nan=False)
+        json.dump(json_ready(res), sys.stdout, indent=2, allow_nan=False)
         sys.stdout.write("\n")
     else:
         print(format_table(res))

@@ -6,9 +6,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from ..pipeline import Runner
 from ..plugins import load_registry
 from ..progress import Progress
-from ..runner import Runner
 from ._pipeline_args import add_pipeline_args, config_from_args, print_summary
 
 

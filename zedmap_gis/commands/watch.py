@@ -8,9 +8,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ..pipeline import Runner
 from ..plugins import load_registry
 from ..progress import Progress
-from ..runner import Runner
 from ..stages import StreamPause
 from ._pipeline_args import add_pipeline_args, config_from_args, print_summary
 
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     cfg = config_from_args(args, registry, source="watch")
     source = registry.create("frame_source", cfg.frame_source.name, cfg.frame_source.params, None)
     runner = Runner(cfg, registry, args.output, progress=progress, stop_after=args.stop_after)
-    runner.live_previews = True
+    runner.previews.enabled = True
     runner.prefetch_features = True
     progress.start("frames", None, "frames")
     runner.start_progress()

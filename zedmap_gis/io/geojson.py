@@ -36,7 +36,11 @@ def _to_output(geom: Any, local_frame: LocalFrame | None) -> Any:
     return shapely.transform(geom, to_lonlat)
 
 
-def _collection(features: list[dict[str, Any]], name: str, local_frame: LocalFrame | None) -> dict[str, Any]:
+def feature_collection(
+    features: list[dict[str, Any]], name: str, local_frame: LocalFrame | None, **meta: Any
+) -> dict[str, Any]:
+    """A named FeatureCollection whose ``zedmap`` member holds the project CRS, origin (CRS
+    metres) and georeferencing flag of ``local_frame``, then ``meta``."""
     return {
         "type": "FeatureCollection",
         "name": name,
@@ -44,6 +48,7 @@ def _collection(features: list[dict[str, Any]], name: str, local_frame: LocalFra
             "project_crs": local_frame.crs if local_frame else None,
             "origin": local_frame.origin.tolist() if local_frame is not None else None,
             "georeferenced": bool(local_frame and local_frame.georeferenced),
+            **meta,
         },
         "features": features,
     }
@@ -82,7 +87,7 @@ def write_clusters_geojson(
 ) -> Path:
     """Write ``clusters.geojson`` (footprints, cluster ids, BA window marked), atomically."""
     return write_json_atomic(
-        path, _collection(clusters_features(clusters, frames, local_frame), "clusters", local_frame)
+        path, feature_collection(clusters_features(clusters, frames, local_frame), "clusters", local_frame)
     )
 
 
@@ -145,7 +150,7 @@ def markers_features(markers: dict[str, dict[str, Any]], local_frame: LocalFrame
 
 def write_markers_geojson(path: Path, markers: dict[str, dict[str, Any]], local_frame: LocalFrame | None) -> Path:
     """Write ``markers.geojson`` (see :func:`markers_features`), atomically."""
-    return write_json_atomic(path, _collection(markers_features(markers, local_frame), "markers", local_frame))
+    return write_json_atomic(path, feature_collection(markers_features(markers, local_frame), "markers", local_frame))
 
 
 def write_cameras_geojson(
@@ -158,4 +163,4 @@ def write_cameras_geojson(
 ) -> Path:
     """Write ``cameras.geojson``, atomically."""
     feats = cameras_features(frames, poses, status, footprints, local_frame)
-    return write_json_atomic(path, _collection(feats, "cameras", local_frame))
+    return write_json_atomic(path, feature_collection(feats, "cameras", local_frame))

@@ -8,7 +8,7 @@ of it for one window (:func:`match_window`).
 
 Pixel frames: keypoints are distorted pixels of the *full-resolution* frame;
 RANSAC thresholds are pixels at the *matching resolution* (the full frame
-scaled by ``MatcherParams.downsample``).
+scaled by ``matching.downsample``, :class:`~zedmap_gis.config.MatchingConfig`).
 """
 
 from .cache import FeatureStore, decode_scales, sample_colors

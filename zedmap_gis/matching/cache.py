@@ -12,9 +12,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..config import MatchingConfig
 from ..frames import load_gray, load_rgb
 from ..model import Features, Frame
-from ..stages import Matcher, MatcherParams
+from ..stages import Matcher
 
 
 @dataclass
@@ -54,7 +55,7 @@ class FeatureStore:
     ``load_s`` / ``extract_s`` seconds of each cached frame.
     """
 
-    def __init__(self, matcher: Matcher, params: MatcherParams, colors: bool = True) -> None:
+    def __init__(self, matcher: Matcher, params: MatchingConfig, colors: bool = True) -> None:
         self.matcher = matcher
         self.params = params
         self.colors = colors
@@ -96,10 +97,10 @@ class FeatureStore:
         the frame, at least ``min_width`` (or the frame's width, if smaller) and at most
         ``max_width`` pixels when those are set."""
         w = max(1, round(frame.width * self.params.downsample))
-        floor = int(getattr(self.params, "min_width", 0) or 0)
+        floor = int(self.params.min_width or 0)
         if floor > 0:
             w = max(w, min(floor, frame.width))
-        cap = int(getattr(self.params, "max_width", 0) or 0)
+        cap = int(self.params.max_width or 0)
         return min(w, cap) if cap > 0 else w
 
     def get(self, frame: Frame, max_width: int | None = None) -> Features:

@@ -30,11 +30,8 @@ def _hypotheses() -> list[tuple[int, float]]:
     cameras* at the requested threshold. The runs: OpenCV's USAC
     (``USAC_ACCURATE``, graph-cut RANSAC with local optimisation, at 3 and 1 x
     the threshold; ``USAC_MAGSAC``, MAGSAC++) and classic RANSAC at 2 x, a
-    diverse set: on 230 pairs (Toledo, Brighton, simulated flights; ORB and
-    SIFT; consecutive and skip-one/two pairs) one USAC run found the right
-    pose in 85 % of the pairs, the four runs scored by cheirality in 94-96 %,
-    the misses being mostly weak ORB pairs (forest canopy, strip turns).
-    Without USAC: plain RANSAC at 3, 1 and 2 x. The first (loosest) run also
+    diverse set that finds the right pose far more often than one run
+    (docs/tuning.md#matching). Without USAC: plain RANSAC at 3, 1 and 2 x. The first (loosest) run also
     rejects hopeless pairs early (see :func:`verify_pair`).
     """
     accurate = getattr(cv2, "USAC_ACCURATE", None)

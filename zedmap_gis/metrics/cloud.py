@@ -29,7 +29,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import ZedmapError
-from .dsm import ALIGN_MODES, nmad
+from .alignment import ALIGN_MODES
+from .statistics import NMAD_FACTOR, nmad
 
 
 def subsample(points: np.ndarray, max_points: int, seed: int = 0) -> np.ndarray:
@@ -96,7 +97,7 @@ def _icp_translation(
             normals_ref[todo] = vec[:, :, 0]
         normals = normals_ref[j]
         r = np.einsum("ni,ni->n", q - ref[j], normals)
-        s = 1.4826 * np.median(np.abs(r - np.median(r))) + 1e-9
+        s = NMAD_FACTOR * np.median(np.abs(r - np.median(r))) + 1e-9
         w = np.clip(2.5 * s / np.maximum(np.abs(r), 1e-12), 0.0, 1.0)  # Huber weights
         w[np.abs(r) > 5 * s] = 0.0
         A = (normals * w[:, None]).T @ normals

@@ -103,12 +103,8 @@ def local_view(depth: DepthMap, georef: Similarity) -> LocalView:
 
 
 def _config_cell(config: Any) -> float:
-    """The requested DSM cell: ``products.dsm_cell``, else ``fuser.params.dsm_cell`` (0 = auto)."""
-    cell = float(getattr(getattr(config, "products", None), "dsm_cell", 0.0) or 0.0)
-    if cell <= 0:
-        fuser = getattr(config, "fuser", None)
-        cell = float(getattr(getattr(fuser, "params", None), "dsm_cell", 0.0) or 0.0)
-    return cell
+    """The requested DSM cell: ``products.dsm_cell`` (metres; 0 = auto)."""
+    return float(getattr(getattr(config, "products", None), "dsm_cell", 0.0) or 0.0)
 
 
 def _depth_summaries(

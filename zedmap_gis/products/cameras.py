@@ -7,7 +7,7 @@ Status of a frame (``cameras.geojson``):
 * ``"window"``: adjusted in a window (never an anchor);
 * ``"fallback"``: its window failed; the pose comes from GNSS/metadata only;
 * ``"localized"``: in a cluster but outside its bundle-adjustment window;
-  posed by PnP on the window's tie-points (``bundle_adjuster.localize_members``);
+  posed by PnP on the window's tie-points (``bundle.localize_members``);
 * ``"member"``: in a cluster but in no window, and not localized (no pose of its own);
 * ``"unused"``: in no cluster.
 

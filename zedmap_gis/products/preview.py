@@ -102,9 +102,9 @@ class _Canvas:
         z = pts[:, 2]
         H, count, rgb = self.H.reshape(-1), self.count.reshape(-1), self.rgb.reshape(-1, 3)
         count += np.bincount(flat, minlength=H.size)
-        # Max per cell with an unbuffered ufunc (no sort: about 10 x faster than a lexsort on
-        # 2 million points); a cell's colour is its top point's (on a tie with an earlier
-        # chunk, this chunk's; between tied points of one chunk, any one of them).
+        # Max per cell with an unbuffered ufunc (no sort, see docs/tuning.md#products); a cell's
+        # colour is its top point's (on a tie with an earlier chunk, this chunk's; between tied
+        # points of one chunk, any one of them).
         np.maximum.at(H, flat, z)
         top = z >= H[flat]
         if colors is None or len(colors) != len(pts):

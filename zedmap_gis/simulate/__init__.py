@@ -11,9 +11,14 @@ real flight; the truth (poses, DSM, ortho, depth maps, markers) goes to
 ``truth/``.
 
 Modules, one job each: :mod:`.params` (every parameter), :mod:`.scene`
-(the world), :mod:`.texture` (procedural albedo), :mod:`.render` (the
-numba ray caster), :mod:`.flight` (plan, attitudes, GNSS/IMU reports),
-:mod:`.write` (files), :mod:`.core` (:func:`simulate`).
+(the world's rasters), :mod:`.objects` (buildings, trees, markers),
+:mod:`.layout` (:func:`generate_scene`), :mod:`.draw` (drawing on the
+rasters), :mod:`.materials` (material codes and palette), :mod:`.texture`
+(procedural albedo), :mod:`.render` (the numba ray caster), :mod:`.flight`
+(plan, attitudes, GNSS/IMU reports), :mod:`.write` (files),
+:mod:`.visibility` (what the frames see), :mod:`.core` (:func:`simulate`).
+The world's grid is the products' :class:`~zedmap_gis.products.grid.Grid`
+(re-exported here).
 
 Example::
 
@@ -22,11 +27,14 @@ Example::
     result.images, result.poses["SIM_0001.JPG"], result.dsm
 """
 
+from ..products.grid import Grid
 from .core import SimResult, marker_observations, scene_cell, simulate
 from .flight import FrameState, make_camera
+from .layout import generate_scene
+from .objects import Building, Marker, Tree
 from .params import SimParams
 from .render import Renderer, cast_rays, warmup
-from .scene import Building, Grid, Marker, Scene, Tree, generate_scene
+from .scene import Scene
 
 __all__ = [
     "Building",

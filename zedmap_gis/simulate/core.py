@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ..crs import GeoConverter, crs_string, resolve_crs
+from ..georef.crs import GeoConverter, crs_string, resolve_crs
 from ..model import CameraModel, Pose
 from ..progress import Progress, silent
 from .flight import (
@@ -21,9 +21,11 @@ from .flight import (
     make_camera,
     plan_flight,
 )
+from .layout import generate_scene
+from .objects import Marker
 from .params import SimParams
 from .render import Renderer, cast_rays, finish_frame
-from .scene import Marker, Scene, generate_scene
+from .scene import Scene
 from .write import (
     geodetic,
     write_camera,
@@ -316,7 +318,8 @@ def _poses_document(
             for f in frames
         ],
         "scene": {
-            "grid": {"x0": g.x0, "y0": g.y0, "cell": g.cell, "rows": g.rows, "cols": g.cols},
+            # The file's "y0" is the grid's north edge (Grid.y1): the poses.json format is unchanged.
+            "grid": {"x0": g.x0, "y0": g.y1, "cell": g.cell, "rows": g.rows, "cols": g.cols},
             "bounds": list(g.bounds),
             "z_range": list(scene.z_range),
             "buildings": [b.to_dict() for b in scene.buildings],

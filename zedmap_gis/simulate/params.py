@@ -216,7 +216,7 @@ class SimParams:
             datetime.fromisoformat(self.start_time)
         except ValueError:
             raise bad(f"start time {self.start_time!r} is not ISO 8601") from None
-        from ..crs import resolve_crs
+        from ..georef.crs import resolve_crs
 
         try:
             resolve_crs(self.crs)

@@ -10,7 +10,8 @@ with windows when the column is a building and the step is high, else the
 texture at that point). ``t`` along ``d = R^T (x, y, 1)`` is the z-depth.
 
 Grid units inside the kernels: ``gx = (x - x0) / cell`` (columns) and
-``gy = (y0 - y) / cell`` (rows); heights stay in metres.
+``gy = (y1 - y) / cell`` (rows; ``x0`` the grid's west, ``y1`` its north
+edge); heights stay in metres.
 """
 
 from __future__ import annotations
@@ -447,7 +448,7 @@ class Renderer:
             self.scene.objtab, self.texels, self.meta, M.PALETTE, float(g.cell),
             int(self.scene.seed % 1000003), np.asarray(self.scene.sun, dtype=np.float64),
             self.rays, self.ss, self.centre_rays, Rt, (C[0] - g.x0) / g.cell,
-            (g.y0 - C[1]) / g.cell, float(C[2]), self.zmax, self.zmin, lod, LATTICE, rgb, depth,
+            (g.y1 - C[1]) / g.cell, float(C[2]), self.zmax, self.zmin, lod, LATTICE, rgb, depth,
         )
         return rgb, depth
 
@@ -494,7 +495,7 @@ def cast_rays(
     g = scene.grid
     o = np.atleast_2d(np.asarray(origins, dtype=np.float64))
     d = np.atleast_2d(np.asarray(directions, dtype=np.float64))
-    og = np.column_stack([(o[:, 0] - g.x0) / g.cell, (g.y0 - o[:, 1]) / g.cell, o[:, 2]])
+    og = np.column_stack([(o[:, 0] - g.x0) / g.cell, (g.y1 - o[:, 1]) / g.cell, o[:, 2]])
     dg = np.column_stack([d[:, 0] / g.cell, -d[:, 1] / g.cell, d[:, 2]])
     n = len(og)
     t = np.empty(n)
@@ -547,7 +548,7 @@ def warmup() -> float:
     import time
 
     from ..geometry import rotation_from_ypr
-    from .scene import Grid
+    from ..products.grid import Grid
     from .texture import fbm_patch
 
     t = time.perf_counter()

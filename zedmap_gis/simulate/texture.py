@@ -458,20 +458,20 @@ def compose_albedo(
 
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
-def _fbm_patch(x0, y0, cell, rows, cols, wl_max, wl_min, gain, seed, lat):
+def _fbm_patch(x0, y1, cell, rows, cols, wl_max, wl_min, gain, seed, lat):
     out = np.empty((rows, cols), dtype=np.float32)
     for r in prange(rows):
-        y = y0 - (r + 0.5) * cell
+        y = y1 - (r + 0.5) * cell
         for c in range(cols):
             out[r, c] = fbm(x0 + (c + 0.5) * cell, y, wl_max, wl_min, gain, seed, lat)
     return out
 
 
 def fbm_patch(
-    x0: float, y0: float, cell: float, rows: int, cols: int, wl_max: float, wl_min: float,
+    x0: float, y1: float, cell: float, rows: int, cols: int, wl_max: float, wl_min: float,
     gain: float, seed: int,
 ) -> np.ndarray:
-    """(rows, cols) float32 of :func:`fbm` at cell centres ``(x0 + (c+.5) cell, y0 - (r+.5) cell)``
-    (any consistent metric frame; the scene uses grid-local metres)."""
-    return _fbm_patch(float(x0), float(y0), float(cell), int(rows), int(cols), float(wl_max),
+    """(rows, cols) float32 of :func:`fbm` at cell centres ``(x0 + (c+.5) cell, y1 - (r+.5) cell)``
+    (``x0`` west, ``y1`` north edge of the patch; any consistent metric frame)."""
+    return _fbm_patch(float(x0), float(y1), float(cell), int(rows), int(cols), float(wl_max),
                       float(wl_min), float(gain), int(seed), LATTICE)

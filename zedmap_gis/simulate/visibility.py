@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from ..io.cog import read_raster
-from ..metrics.dsm import aggregate_max, heights_of, sample
+from ..metrics.heights import heights_of, sample
+from ..metrics.reference import aggregate_max
 from ..model import Raster
 from .core import SimResult
 

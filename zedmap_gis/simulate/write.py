@@ -23,14 +23,15 @@ import numpy as np
 from PIL import Image
 from PIL.TiffImagePlugin import IFDRational
 
-from ..crs import GeoConverter
 from ..frames.gnss_csv import write_gnss_csv
 from ..frames.intrinsics import write_camera_file
+from ..georef.crs import GeoConverter
 from ..io import atomic_path, write_cog, write_json_atomic, write_text_atomic
 from ..model import CameraModel, GnssFix, Raster
 from .flight import FrameState
+from .objects import Marker
 from .params import DIAGONAL_35MM, SENSOR_WIDTH_MM
-from .scene import Marker, Scene
+from .scene import Scene
 
 # Truth rasters are large (cells of GSD / 2): DEFLATE level 1 writes them ~3x faster than the
 # default level 6 for ~10 % larger files.

@@ -137,7 +137,7 @@ class DiffusionDepthBackend(abc.ABC):
         return comps
 
     def seed_for(self, request: DepthRequest) -> int:
-        """Generator seed of a request: ``request.seed`` (the runner fills it from ``params.seed``)."""
+        """Generator seed of a request: ``request.seed`` (the core fills it from ``depth.seed``)."""
         return int(request.seed) % (2**63)
 
     # ------------------------------------------------------------------
@@ -158,7 +158,7 @@ class DiffusionDepthBackend(abc.ABC):
         anchors = usable_anchors(request.anchors, w, h)
         if len(anchors) < self.params.min_anchors:
             return self.empty(request, anchors, time.perf_counter() - t0)
-        device = choose_device(self.params.device, request.device)
+        device = choose_device(request.device)
         with self._lock:
             loaded_before = self._components is not None
             t_load = time.perf_counter()

@@ -31,29 +31,18 @@ def resolve_device(requested: str = "auto") -> torch.device:
     if name == "cuda" or name.startswith("cuda:"):
         if not torch.cuda.is_available():
             raise ZedmapError(
-                f"depth_model.device={requested!r} but torch sees no CUDA GPU "
+                f"depth.device={requested!r} but torch sees no CUDA GPU "
                 f"(torch {torch.__version__}); use device='auto' or 'cpu'"
             )
         return torch.device(name)
-    raise ZedmapError(f"depth_model.device must be 'auto', 'cpu' or 'cuda', not {requested!r}")
+    raise ZedmapError(f"depth.device must be 'auto', 'cpu' or 'cuda', not {requested!r}")
 
 
-def choose_device(params_device: str, request_device: str | None) -> torch.device:
-    """The device of one prediction.
-
-    An explicit ``params_device`` (``"cpu"`` or ``"cuda"``) always wins. With
-    ``"auto"`` a request asking for ``"cuda"`` gets CUDA (an error without a
-    GPU); otherwise the device is detected (CUDA when available). A request's
-    ``"cpu"`` under ``"auto"`` counts as "not given", since it is the
-    request's default: use ``device = "cpu"`` in the config to force the CPU.
-    """
-    explicit = (params_device or "auto").strip().lower()
-    if explicit != "auto":
-        return resolve_device(explicit)
-    req = (request_device or "").strip().lower()
-    if req == "cuda" or req.startswith("cuda:"):
-        return resolve_device(req)
-    return resolve_device("auto")
+def choose_device(request_device: str | None) -> torch.device:
+    """The device of one prediction: the request's (``DepthRequest.device``, which the core
+    fills from ``depth.device``); ``None``, ``""`` or ``"auto"`` detect it (CUDA when
+    available). A request for CUDA without a GPU is a one-line :class:`ZedmapError`."""
+    return resolve_device(request_device or "auto")
 
 
 def resolve_dtype(name: str, device: torch.device) -> torch.dtype:

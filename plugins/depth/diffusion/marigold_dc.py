@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from zedmap_gis.metrics.statistics import NMAD_FACTOR
 from zedmap_gis.model import DepthRequest
 
 from .anchors import AnchorSet, rescale_uv, robust_range
@@ -142,7 +143,7 @@ class MarigoldDCDepth(DiffusionDepthBackend):
                     w_step = weights
                     if p.outlier_gate > 0:
                         med = resid.median()
-                        mad = 1.4826 * (resid - med).abs().median()
+                        mad = NMAD_FACTOR * (resid - med).abs().median()
                         keep = resid <= torch.clamp_min(med + p.outlier_gate * mad, gate_floor)
                         w_step = weights * keep
                         gated = int((~keep).sum())

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from zedmap_gis.metrics.statistics import NMAD_FACTOR
 from zedmap_gis.model import DepthMap, DepthRequest
 
 from .anchors import AnchorSet
@@ -31,7 +32,7 @@ def robust_spread(members: np.ndarray) -> np.ndarray | None:
     if members.shape[0] < 2:
         return None
     med = np.median(members, axis=0)
-    return 1.4826 * np.median(np.abs(members - med[None]), axis=0)
+    return NMAD_FACTOR * np.median(np.abs(members - med[None]), axis=0)
 
 
 def make_depth_map(
@@ -57,7 +58,7 @@ def make_depth_map(
     inlier_ratio = float(np.mean(np.abs(res[finite]) <= thr)) if finite.any() else 0.0
     if finite.any():
         r = res[finite]
-        mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        mad = NMAD_FACTOR * float(np.median(np.abs(r - np.median(r))))
     else:
         mad = 0.0
     tau = max(float(np.median(anchors.sigma)), mad, 1e-3 * float(np.median(anchors.z)), 1e-9)

@@ -2,9 +2,8 @@
 
 Every field has a default and is validated by the config against its type.
 Units: pixels for resolutions, metres for depths and thresholds, seconds for
-times. The inherited fields of :class:`zedmap_gis.stages.DepthParams` are
-``width`` (processing width, pixels, 1024 as in the paper), ``device``
-(``"auto"``, ``"cpu"``, ``"cuda"``) and ``seed``.
+times. The processing width, device and seed are the core's ``[depth]``
+section; the request carries them (:class:`zedmap_gis.model.DepthRequest`).
 """
 
 from __future__ import annotations
@@ -57,7 +56,7 @@ class DiffusionDepthParams(DepthParams):
     ``min_anchors``: with fewer usable anchors no metric depth can be made:
     the map is all NaN (confidence 0, ``info["status"] = "too_few_anchors"``).
     ``min_confidence``: pixels with a lower confidence are set to NaN (0 =
-    keep all).
+    keep all). See ``docs/tuning.md#depth_model-diffusion``.
     """
 
     depth_weights: str = MARIGOLD_REPO

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from zedmap_gis.metrics.statistics import NMAD_FACTOR
+
 from .anchors import CleanAnchors
 
 
@@ -84,7 +86,7 @@ def pair_scale(
         return PairScale(1.0, float("nan"), n, False)
     ratio = anchors.depth[ok] / zs[ok]
     med = float(np.median(ratio))
-    mad = float(np.median(np.abs(ratio - med))) * 1.4826
+    mad = float(np.median(np.abs(ratio - med))) * NMAD_FACTOR
     se = 1.2533 * mad / np.sqrt(n)
     apply = abs(med - 1.0) > max(min_change, k_se * se)
     return PairScale(med if apply else 1.0, med, n, bool(apply))

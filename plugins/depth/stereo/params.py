@@ -19,15 +19,13 @@ from zedmap_gis.stages import DepthParams
 class StereoParams(DepthParams):
     """Rectified semi-global matching against the BA neighbours, guided by the anchors.
 
-    Defaults were chosen by measurement (``benchmarks/bench_depth_stereo.py``
-    and sweeps on simulated flights, validity against Toledo's BA anchors).
+    Why the defaults: ``docs/tuning.md#depth_model-stereo``.
 
-    Inherited: ``width`` processing width (pixels, 1024 as in the paper),
-    ``device`` (ignored: OpenCV runs on the CPU), ``seed`` (unused: the backend
-    is deterministic).
+    The processing width, device and seed are the core's ``[depth]`` section:
+    the request's frames come at that width; OpenCV runs on the CPU and the
+    backend is deterministic.
 
-    Matching (OpenCV ``StereoSGBM``, chosen by measurement on simulated
-    flights, see ``benchmarks/bench_depth_stereo.py``): ``block_size`` odd
+    Matching (OpenCV ``StereoSGBM``): ``block_size`` odd
     window (pixels); ``p1`` / ``p2`` smoothness penalties per window pixel
     (OpenCV's ``P1 = p1 * block_size**2``); ``uniqueness`` percent margin of
     the best cost; ``speckle_window`` (pixels, 0 = off) and
@@ -79,14 +77,8 @@ class StereoParams(DepthParams):
     whose neighbours all lie behind the frame): a depth seen by one pair only
     is kept when one of the 8 anchors nearest to it within ``confirm_radius``
     pixels agrees with it (``check_tol`` / ``check_sigma``), else dropped and
-    not filled (later frames see it again). Measured on live runs (batch):
-    Toledo keeps 374 600 DSM cells, 9 of them more than 10 m below the
-    ground (4 861 of 388 800 without the rule); Brighton 344 400 cells whose
-    cloud lies 0.249 m (median) / 1.71 m (p95) from the reference after the
-    vertical shift (433 200 cells at 0.270 / 2.26 m without the rule); the
-    demo flight's shape RMSE 1.11 m (1.14 m without, 1.30 m when the dropped
-    pixels are filled). Without the anchors' confirmation (every one-pair
-    depth dropped) Brighton keeps 227 000 cells only.
+    not filled (later frames see it again): one-sided stereo's gross errors
+    go, most of its coverage stays.
 
     Filling: a hole pixel is filled only when ``fill_min_anchors`` anchors
     lie within ``fill_radius`` pixels; the edge-aware interpolation is a
