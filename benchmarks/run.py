@@ -401,7 +401,7 @@ def exp_peers(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
              "original": ["--width", "0", "--ours", "all"]}
     rows = []
     for mode, extra in modes.items():
-        out = RESULTS / ("ba.json" if mode == "resized" else "ba_original.json")
+        out = args.results / ("ba.json" if mode == "resized" else "ba_original.json")
         cmd = [sys.executable, str(script), "--no-synthetic", "--datasets", *datasets, *extra, "--out", str(out)]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=7200)
         data = json.loads(out.read_text()) if r.returncode == 0 and out.exists() else {}
@@ -540,6 +540,7 @@ def main(argv: list[str] | None = None) -> int:
     args.scaling_widths = [int(x) for x in args.scaling_widths.split(",") if x]
     work = args.work or Path(tempfile.mkdtemp(prefix="zedmap_bench_"))
     work.mkdir(parents=True, exist_ok=True)
+    args.results.mkdir(parents=True, exist_ok=True)
     info = machine()
     if args.quick:
         inp = simulated(work, 2, 1, 320)
@@ -548,7 +549,6 @@ def main(argv: list[str] | None = None) -> int:
         row = {"experiment": "quick", **r}
         if r["returncode"] == 0:
             row["per_frame"] = per_frame(json.loads((out / "run_summary.json").read_text()))
-        args.results.mkdir(parents=True, exist_ok=True)
         (args.results / "quick.json").write_text(json.dumps({"machine": info, "rows": [row]}, indent=2))
         print(json.dumps(row.get("per_frame", {}), indent=1))
         return 0 if r["returncode"] == 0 else 1
@@ -557,7 +557,6 @@ def main(argv: list[str] | None = None) -> int:
         t = time.perf_counter()
         new = EXPERIMENTS[name](work, args)
         rows += new
-        args.results.mkdir(parents=True, exist_ok=True)
         (args.results / f"{name}.json").write_text(
             json.dumps({"machine": info, "seconds": time.perf_counter() - t, "rows": new}, indent=2, default=str))
     md = markdown(rows, info)

@@ -38,6 +38,7 @@ from ..runlog import RunLog
 from ..stages import StageContext, StreamPause
 from .finish import RunOutcome, refuse, write_products
 from .fusion import Fusion
+from .implementations import Implementations
 from .ingest import Ingest
 from .previews import LivePreviews
 from .scheduler import DepthModelRef, DepthScheduler
@@ -86,51 +87,30 @@ class Runner:
         self.control: GroundControl | None = (
             load_ground_control(ctl.gcp, ctl.check_points, ctl.sigma_xy, ctl.sigma_z) if ctl.gcp else None)
         self.context = StageContext(out_dir=self.out_dir, log=self.log, config=config.to_dict())
-        self.stages = self._create_stages()  # a missing optional dependency fails here, before any work
-        self.writers = [(name, registry.create("writer", name, registry.get("writer", name).impl.params_type(),
-                                               self.context))
-                        for name in (config.products.writers if stop_after == "all" else [])]
+        self.stages = Implementations.create(config, registry, self.context, stop_after)
         self.clusters: list[Cluster] = []
         self.windows: list[WindowResult] = []
         self.clusterer = Clusterer(self.flight, min_overlap=config.clustering.min_overlap,
                                    mode=config.clustering.mode if config.input.use_gnss else "triples",
                                    max_frames=config.clustering.max_frames,
                                    hold_for_tail=config.clustering.hold_for_tail, live=config.clustering.live)
-        self.features = FeatureStore(self.stages["matcher"], config.matching)
+        self.features = FeatureStore(self.stages.matcher, config.matching)
         self.georef = Georeferencer.from_config(config.bundle)
-        self.solver = WindowSolver(self.features, self.stages["matcher"], self.stages["bundle_adjuster"],
+        self.solver = WindowSolver(self.features, self.stages.matcher, self.stages.bundle_adjuster,
                                    config.bundle_adjuster.name, config.bundle, self.georef, self.flight,
                                    self.log, self.timer.add, self.work_dir)
-        self.fusion = Fusion(self._new_fuser) if stop_after == "all" else None
+        self.fusion = Fusion(self.stages.new_fuser) if stop_after == "all" else None
+        depth = DepthModelRef(config.depth_model.name, config.depth_model.params, self.stages.depth_model,
+                              self.stages.depth_devices())
         self.scheduler = DepthScheduler(
-            self.stages.get("executor"), self._depth_model(), config.depth, self.ingest.frames, self.fusion,
-            self.work_dir, self.log, self.timer, self.progress, on_fused=lambda: self.previews.maybe_write())
+            self.stages.executor, depth, config.depth, self.ingest.frames, self.fusion, self.work_dir,
+            self.log, self.timer, self.progress, on_fused=lambda: self.previews.maybe_write())
         self.previews = LivePreviews(self.out_dir, self.fusion, self.scheduler.counts, lambda: self.georef.similarity,
                                      lambda: self.local_frame, config, self.log, self.timer)
         self.prefetch_features = False
         self._final_stats: dict[str, Any] = {"status": "off"}
         self._georef: FinalGeoref | None = None
         self._finished = False
-
-    def _create_stages(self) -> dict[str, Any]:
-        needed = ["matcher", "bundle_adjuster"]
-        if self.stop_after in ("depth", "all"):
-            needed += ["depth_model", "executor"]
-        stages = {}
-        for stage in needed:
-            sc = self.config.stage(stage)
-            stages[stage] = self.registry.create(stage, sc.name, sc.params, self.context)
-        return stages
-
-    def _new_fuser(self) -> Any:
-        sc = self.config.fuser
-        return self.registry.create("fuser", sc.name, sc.params, self.context)
-
-    def _depth_model(self) -> DepthModelRef:
-        sc = self.config.depth_model
-        impl = self.registry.get("depth_model", sc.name).impl if "depth_model" in self.stages else None
-        return DepthModelRef(sc.name, sc.params, self.stages.get("depth_model"),
-                             impl.devices if impl is not None else ("cpu",))
 
     # ------------------------------------------------------------------
     @property
@@ -274,13 +254,14 @@ class Runner:
                 self._final_adjustment()
             self.features.close()
             self.progress.finish("depth")
-            if "executor" in self.stages:
-                self.stages["executor"].shutdown()
+            if self.stages.executor is not None:
+                self.stages.executor.shutdown()
             if self.stop_after == "all":
                 self.progress.message("zedmap: fusing, building and writing the products")
             outcome = self._outcome()  # clusters.geojson in the frame the flight was mapped in
             georef = self.final_georef() if self.stop_after == "all" else None
-            products = write_products(outcome, self.fusion, georef, self.writers, self.config, self.log, self.timer)
+            products = write_products(outcome, self.fusion, georef, self.stages.writers, self.config, self.log,
+                                      self.timer)
         finally:
             self.log.close()
         summary = RunSummary(
