@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..config.sections import BundleConfig
 from ..model import Frame, Pose
 from .priors import prior_axis
 from .similarity import ControlObservation, GeorefObservation, Similarity, estimate_similarity
@@ -36,10 +37,9 @@ class Georeferencer:
         self.stats: dict = {}
 
     @classmethod
-    def from_config(cls, bundle: object) -> Georeferencer:
-        """From a :class:`~zedmap_gis.config.BundleConfig` (its GNSS and attitude sigmas)."""
-        return cls(bundle.gnss_sigma_xy, bundle.gnss_sigma_z, bundle.gimbal_sigma_deg,  # type: ignore[attr-defined]
-                   bundle.nadir_sigma_deg)  # type: ignore[attr-defined]
+    def from_config(cls, bundle: BundleConfig) -> Georeferencer:
+        """From the ``[bundle]`` section (its GNSS and attitude sigmas)."""
+        return cls(bundle.gnss_sigma_xy, bundle.gnss_sigma_z, bundle.gimbal_sigma_deg, bundle.nadir_sigma_deg)
 
     def axis_prior(self, frame: Frame) -> tuple[np.ndarray, float]:
         """The frame's expected optical axis (world frame) and sigma (radians)."""
