@@ -8,10 +8,13 @@ file per experiment to ``benchmarks/results/`` plus a markdown table
 Experiments (``--only`` picks some):
 
 * ``datasets``: the default CPU stages at processing width 1024 on the
-  simulated flight, Toledo and Brighton: per-stage seconds per frame (from
-  the run's ``run_summary.json``), end-to-end seconds per frame, peak resident
-  memory of the process (sampled with psutil), product quality (DSM Eq. 5-7,
-  against the simulator's truth and Brighton's reference cloud).
+  simulated flight, Toledo, Brighton and seneca (no camera file): per-stage
+  seconds per frame (from the run's ``run_summary.json``), end-to-end seconds
+  per frame, peak resident memory of the process (sampled with psutil),
+  product quality (DSM Eq. 5-7, the fraction of the ground two or more frames
+  see that the DSM covers, cells far from the median, against the simulator's
+  truth and Brighton's reference cloud); ``--depth-frames middle,cover`` runs
+  each flight once per mode, side by side.
 * ``backends``: the same flight with each installed matcher / BA backend /
   depth backend (diffusion backends only where weights are found).
 * ``streaming``: ``zedmap watch`` while frames are copied in every
@@ -159,8 +162,11 @@ def pipeline_args(inp: dict[str, Path], out: Path, extra: list[str]) -> list[str
 # Quality of a finished run
 # --------------------------------------------------------------------------
 def quality(out: Path, inp: dict[str, Path], dataset: str) -> dict[str, Any]:
+    import numpy as np
+
+    from zedmap_gis.errors import ZedmapError
     from zedmap_gis.io import read_raster
-    from zedmap_gis.metrics import cloud_to_cloud, compare_dsm, dsm_quality
+    from zedmap_gis.metrics import cloud_to_cloud, compare_dsm, dsm_quality, heights_of, run_coverage
 
     q: dict[str, Any] = {}
     dsm = out / "dsm.tif"
@@ -171,6 +177,17 @@ def quality(out: Path, inp: dict[str, Path], dataset: str) -> dict[str, Any]:
     summary = json.loads((out / "run_summary.json").read_text())
     q["ba_rmse_px"] = [w["rmse_final"] for w in summary["windows"] if not w["fallback"]]
     q["windows_fallback"] = sum(w["fallback"] for w in summary["windows"])
+    q["depth_maps"] = len(summary.get("depth_maps", []))
+    try:
+        q["seen_coverage"] = run_coverage(out)
+    except ZedmapError as exc:
+        q["seen_coverage"] = {"error": str(exc)}
+    z, valid = heights_of(est)
+    h = z[valid]
+    q["far_from_median_30m"] = float((np.abs(h - np.median(h)) > 30.0).mean()) if h.size else float("nan")
+    report = out / "report.json"
+    if report.exists():
+        q["frame_status"] = json.loads(report.read_text()).get("frames", {}).get("status")
     if "truth_dsm" in inp and inp["truth_dsm"].exists():
         ref = read_raster(inp["truth_dsm"])
         for align in ("xyz", "similarity"):
@@ -193,23 +210,35 @@ def quality(out: Path, inp: dict[str, Path], dataset: str) -> dict[str, Any]:
 # --------------------------------------------------------------------------
 def exp_datasets(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
     rows = []
+    modes = args.depth_frames or [None]
     for name in args.datasets:
         inp = dataset_inputs(name, work, args.sim_frames)
         if inp is None:
             print(f"skip {name}: no data at {DATA / name}", file=sys.stderr)
             continue
-        out = work / f"run_{name}"
-        shutil.rmtree(out, ignore_errors=True)
-        r = run_cli(pipeline_args(inp, out, ["--width", str(args.width)]))
-        row = {"experiment": "datasets", "dataset": name, "width": args.width, **r}
-        if r["returncode"] == 0:
-            s = json.loads((out / "run_summary.json").read_text())
-            row.update(frames=s["frames_used"], clusters=len(s["clusters"]), per_frame=per_frame(s),
-                       quality=quality(out, inp, name))
-        rows.append(row)
-        print(f"datasets {name}: {row.get('per_frame', {}).get('end_to_end', float('nan')):.2f} s/frame, "
-              f"peak {r['peak_rss_mib']:.0f} MiB", file=sys.stderr)
+        for mode in modes:
+            out = work / (f"run_{name}" + (f"_{mode}" if mode else ""))
+            shutil.rmtree(out, ignore_errors=True)
+            extra = ["--width", str(args.width)] + (["--depth-frames", mode] if mode else [])
+            for kv in args.set:
+                extra += ["--set", kv]
+            r = run_cli(pipeline_args(inp, out, extra))
+            row = {"experiment": "datasets", "dataset": name, "width": args.width, "overrides": list(args.set), **r}
+            if mode:
+                row["depth_frames"] = mode
+            if r["returncode"] == 0:
+                s = json.loads((out / "run_summary.json").read_text())
+                row.update(frames=s["frames_used"], clusters=len(s["clusters"]), per_frame=per_frame(s),
+                           quality=quality(out, inp, name))
+            rows.append(row)
+            print(f"datasets {_label(row)}: {row.get('per_frame', {}).get('end_to_end', float('nan')):.2f} "
+                  f"s/frame, peak {r['peak_rss_mib']:.0f} MiB, rc={r['returncode']}", file=sys.stderr)
     return rows
+
+
+def _label(row: dict[str, Any]) -> str:
+    """A table row's name: the flight, the backend variant or depth-frame mode if any."""
+    return row["dataset"] + "".join(f" {row[k]}" for k in ("variant", "depth_frames") if k in row)
 
 
 def installed(stage: str) -> list[str]:
@@ -455,7 +484,7 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
                   "| peak MiB |", "|---|---|---|---|---|---|---|---|---|---|"]
         for r in ds:
             pf = r["per_frame"]
-            label = r["dataset"] + (f" {r['variant']}" if "variant" in r else "")
+            label = _label(r)
             lines.append(
                 f"| {label} | {r.get('frames', '')} | {pf.get('ingest', 0):.3f} | "
                 f"{pf.get('features+matching', 0):.3f} | "
@@ -503,16 +532,22 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         lines.append("")
     q = [r for r in rows if r["experiment"] == "datasets" and "quality" in r]
     if q:
-        lines += ["| quality | DSM coverage | NMAD m | local std m | vs truth: shape RMSE / NMAD m (similarity) |",
-                  "|---|---|---|---|---|"]
+        lines += ["| quality | depth maps | DSM coverage | ground seen by 2+ frames: DSM covers | cells > 30 m "
+                  "from the median | NMAD m | local std m | vs truth: shape RMSE / NMAD m (similarity) |",
+                  "|---|---|---|---|---|---|---|---|"]
         for r in q:
             d = r["quality"].get("dsm", {})
             t = r["quality"].get("vs_truth_similarity", {}).get("aligned", {})
             c2c = r["quality"].get("vs_reference_cloud")
+            seen = r["quality"].get("seen_coverage", {})
             extra = f"{t.get('rmse', float('nan')):.3f} / {t.get('nmad', float('nan')):.3f}" if t else (
                 f"vs reference cloud: vertical offset {c2c.get('vertical_offset', float('nan')):+.2f} m, "
                 f"median distance {c2c['aligned']['median']:.2f} m after a shift" if c2c else "")
-            lines.append(f"| {r['dataset']} | {100 * d.get('coverage', float('nan')):.1f} % | "
+            lines.append(f"| {_label(r)} | {r['quality'].get('depth_maps', '')} | "
+                         f"{100 * d.get('coverage', float('nan')):.1f} % | "
+                         f"{100 * seen.get('fraction', float('nan')):.1f} % of "
+                         f"{seen.get('area_m2', float('nan')):.0f} m² | "
+                         f"{100 * r['quality'].get('far_from_median_30m', float('nan')):.2f} % | "
                          f"{d.get('nmad', float('nan')):.3f} | {d.get('mean_local_std', float('nan')):.3f} | {extra} |")
     return "\n".join(lines) + "\n"
 
@@ -520,7 +555,11 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default=",".join(EXPERIMENTS), help="experiments, comma separated")
-    ap.add_argument("--datasets", default="sim,toledo,brighton_beach")
+    ap.add_argument("--datasets", default="sim,toledo,brighton_beach,seneca")
+    ap.add_argument("--depth-frames", default="", metavar="MODE[,MODE]",
+                    help="datasets: run each flight once per depth-frame mode (default: the default mode, once)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config override for the datasets runs (repeatable)")
     ap.add_argument("--stream-datasets", default="toledo")
     ap.add_argument("--stream-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config override for the streaming runs (repeatable)")
@@ -532,9 +571,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scaling-widths", default="512,1024,2048")
     ap.add_argument("--work", type=Path, default=None, help="work folder (default: a temporary one)")
     ap.add_argument("--results", type=Path, default=RESULTS)
+    ap.add_argument("--cli", default=None, metavar="PATH",
+                    help="the zedmap executable to run (default: the one beside this Python); a wrapper "
+                         "around an older checkout measures before and after side by side")
     ap.add_argument("--quick", action="store_true", help="smoke run: two tiny simulated frames")
     args = ap.parse_args(argv)
+    if args.cli:
+        global ZEDMAP
+        ZEDMAP = args.cli
     args.datasets = [d for d in args.datasets.split(",") if d]
+    args.depth_frames = [m for m in args.depth_frames.split(",") if m]
     args.stream_datasets = [d for d in args.stream_datasets.split(",") if d]
     args.scaling_frames = [int(x) for x in args.scaling_frames.split(",") if x]
     args.scaling_widths = [int(x) for x in args.scaling_widths.split(",") if x]

@@ -77,7 +77,7 @@ def test_bad_frames_in_a_stream_are_skipped_and_reported(tmp_path: Path) -> None
     good = (d / "IMG_1.jpg").read_bytes()
     (d / "IMG_9_truncated.jpg").write_bytes(good[: len(good) // 3])
     (d / "IMG_8_fake.jpg").write_text("not a jpeg")
-    write_jpeg(d / "IMG_7_small.jpg", size=(160, 120), lat=47.0712, time=t0 + timedelta(seconds=30))
+    write_jpeg(d / "IMG_7_small.jpg", size=(200, 120), lat=47.0712, time=t0 + timedelta(seconds=30))
     csv = tmp_path / "gnss.csv"
     csv.write_text("image,lat,lon,alt\nIMG_0.jpg,47.07,15.44,400\nGHOST.jpg,47.1,15.4,400\n")
     out = tmp_path / "out"
@@ -87,7 +87,7 @@ def test_bad_frames_in_a_stream_are_skipped_and_reported(tmp_path: Path) -> None
     assert "Traceback" not in proc.stderr
     assert "IMG_9_truncated.jpg" in proc.stderr and "truncated or corrupt" in proc.stderr
     assert "IMG_8_fake.jpg" in proc.stderr and "not an image" in proc.stderr
-    assert "IMG_7_small.jpg" in proc.stderr and "160x120" in proc.stderr
+    assert "IMG_7_small.jpg" in proc.stderr and "200x120" in proc.stderr
     assert "GHOST.jpg" in proc.stderr and "gnss.csv" in proc.stderr
     summary = json.loads((out / "run_summary.json").read_text())
     assert summary["frames_used"] == 6

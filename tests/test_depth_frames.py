@@ -2,12 +2,15 @@
 
 The paper fuses one depth map per cluster (the middle frame); ground that
 buildings and trees hide from it stays empty. ``window`` adds the middle's
-two bundle-adjusted neighbours, ``all`` every posed member. On the simulated
+two bundle-adjusted neighbours, ``all`` every posed member, ``cover`` (the
+default) the frames that add ground two or more frames see. On the simulated
 flight (GNSS noise 2 m / 3 m) the extra maps must be as accurate as the
 middle's and must fill the ground the middle frames cannot see.
 """
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
@@ -35,7 +38,8 @@ def _run(sim, out, frames: str):
 
 @pytest.fixture(scope="module")
 def runs(sim_flight, tmp_path_factory):
-    return {mode: _run(sim_flight, tmp_path_factory.mktemp(f"frames_{mode}"), mode) for mode in ("middle", "window")}
+    return {mode: _run(sim_flight, tmp_path_factory.mktemp(f"frames_{mode}"), mode)
+            for mode in ("middle", "window", "cover")}
 
 
 def _names(summary, records) -> list[str]:
@@ -175,3 +179,33 @@ def test_a_short_window_takes_its_nearest_pose_anchors_as_stereo_partners(tmp_pa
     assert request([21], [16, 17, 19, 20]).min_views == 2
     assert request([20, 21], [16, 17, 18, 19]).min_views == 2
     assert request([18, 19, 20], [16, 17]).min_views == 1
+
+
+def test_cover_maps_more_of_the_ground_two_frames_see_as_accurately(runs, sim_flight) -> None:
+    """The default ``cover`` mode maps ground two or more frames see that the middle frames'
+    maps leave empty, with the DSM as accurate against the truth."""
+    from zedmap_gis.metrics import run_coverage
+
+    _, s_mid = runs["middle"]
+    _, s_cov = runs["cover"]
+    assert len(s_mid.depth_maps) == len(s_mid.clusters) < len(s_cov.depth_maps)
+    mapped = {(r["cluster"], r["frame"]) for r in s_cov.depth_maps}
+    assert all((c.id, c.middle) in mapped for c in s_cov.clusters)
+    rep = {m: json.loads((s.out_dir / "report.json").read_text())["coverage"]
+           for m, s in (("middle", s_mid), ("cover", s_cov))}
+    print(f"ground two or more frames see, DSM covers: middle {rep['middle']['fraction']:.3f} "
+          f"({len(s_mid.depth_maps)} maps), cover {rep['cover']['fraction']:.3f} ({len(s_cov.depth_maps)} maps)")
+    assert rep["cover"]["fraction"] >= rep["middle"]["fraction"] + 0.04
+    assert rep["cover"]["area_m2"] == pytest.approx(rep["middle"]["area_m2"], rel=0.02)  # the same ground
+    # The report's number is the metric of the products on disk (poses.json + dsm.tif).
+    assert run_coverage(s_cov.out_dir)["fraction"] == pytest.approx(rep["cover"]["fraction"], abs=0.002)
+    assert "The ground two or more frames see" in (s_cov.out_dir / "report.html").read_text()
+    # Against the truth: more of it, as accurately (robust errors within 10 %; see the test's notes).
+    truth = read_raster(sim_flight.dsm)
+    c = {m: compare_dsm(read_raster(s.out_dir / "dsm.tif"), truth, align="xyz") for m, s in
+         (("middle", s_mid), ("cover", s_cov))}
+    print({m: {k: round(v["aligned"][k], 3) for k in ("nmad", "abs_p68", "rmse")} | {
+        "completeness": round(v["completeness"], 3)} for m, v in c.items()})
+    assert c["cover"]["completeness"] >= c["middle"]["completeness"] + 0.01
+    for k in ("nmad", "abs_p68"):
+        assert c["cover"]["aligned"][k] <= 1.1 * c["middle"]["aligned"][k], k

@@ -41,10 +41,10 @@ def test_brighton_exif_and_dji_xmp(brighton: Path) -> None:
     assert first.gnss.altitude == pytest.approx(198.309)
     assert first.gimbal.yaw == pytest.approx(45.0)
     assert first.relative_altitude == pytest.approx(39.8)
-    # Intrinsics from the sensor table: 3.61 mm on a 6.17 mm wide sensor, 4000 px.
+    # Intrinsics from the sensor database ("DJI FC300S": 6.16 mm wide), 4000 px.
     cam = camera_from_exif(first)
-    assert cam.guessed and "sensor-table" in cam.source
-    assert cam.fx == pytest.approx(3.61 / 6.17 * 4000)
+    assert cam.guessed and cam.source.startswith("exif-sensor-database") and "DJI FC300S" in cam.source
+    assert cam.fx == pytest.approx(3.61 / 6.16 * 4000)
     assert (cam.cx, cam.cy) == (1999.5, 1124.5)
 
 
@@ -154,13 +154,14 @@ def test_camera_file_rescaled_to_frame_size(tmp_path: Path) -> None:
         resolve_camera(frame, wrong)
 
 
-def test_exif_35mm_fallback(tmp_path: Path) -> None:
+def test_exif_35mm_fallback_then_default_focal_ratio(tmp_path: Path) -> None:
     write_jpeg(tmp_path / "a.jpg", size=(400, 300), focal_mm=None, focal_35=24, model="UNKNOWN")
     cam = resolve_camera(read_frame(tmp_path / "a.jpg"), None)
-    assert cam.source == "exif-35mm" and cam.fx == pytest.approx(24 / np.hypot(36, 24) * 500)
+    assert cam.source.startswith("exif-35mm") and cam.fx == pytest.approx(24 / np.hypot(36, 24) * 500)
+    # No focal length at all: 0.85 x the long side, guessed, never an error.
     write_jpeg(tmp_path / "b.jpg", size=(400, 300), focal_mm=None, focal_35=None)
-    with pytest.raises(ZedmapError, match="no intrinsics"):
-        resolve_camera(read_frame(tmp_path / "b.jpg"), None)
+    cam = resolve_camera(read_frame(tmp_path / "b.jpg"), None)
+    assert cam.guessed and cam.source.startswith("default-focal-ratio") and cam.fx == pytest.approx(340.0)
 
 
 def test_bad_frames_raise_frame_error(tmp_path: Path) -> None:

@@ -25,10 +25,10 @@ from zedmap_gis.pipeline import Runner
 from zedmap_gis.plugins import load_registry
 
 
-def _run(sim, out, clustering: dict):
+def _run(sim, out, clustering: dict, depth: dict | None = None):
     reg = load_registry()
     over = {"input": {"images": str(sim.images_dir), "gnss": str(sim.gnss_csv), "camera": str(sim.camera_json)},
-            "clustering": clustering}
+            "clustering": clustering, "depth": depth or {}}
     runner = Runner(load_config(reg, None, over), reg, out)
     return runner, runner.run(sorted(sim.images))
 
@@ -37,7 +37,8 @@ def _run(sim, out, clustering: dict):
 def live_and_default(sim_flight, tmp_path_factory):
     return {
         "live": _run(sim_flight, tmp_path_factory.mktemp("live"), {"live": True}),
-        "default": _run(sim_flight, tmp_path_factory.mktemp("default"), {}),
+        # The paper's clusters and one depth map per cluster.
+        "default": _run(sim_flight, tmp_path_factory.mktemp("default"), {}, {"frames": "middle"}),
     }
 
 

@@ -9,7 +9,7 @@ One record per frame that has a final pose::
                  "R": [[...], [...], [...]],     # world-to-camera rotation
                  "C": [x, y, z],                 # camera centre, CRS metres
                  "yaw": ..., "pitch": ..., "roll": ...,   # degrees
-                 "camera": {...},                # full-resolution CameraModel
+                 "camera": {...},                # CameraModel at the file's own size
                  "clusters": [0, 1], "gnss": [x, y, z] or null}],
      "ground_control": ["GCP03", ...]}   # markers the georeference was fitted to
 
@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from zedmap_gis.frames.intrinsics import camera_at_size
 from zedmap_gis.geometry import ypr_from_rotation
 from zedmap_gis.hookspecs import hookimpl
 from zedmap_gis.io import write_json_atomic
@@ -35,16 +36,23 @@ from zedmap_gis.stages import Implementation, WriterParams
 CONVENTIONS = (
     "C: camera centre in the project CRS (easting, northing, up; metres; the local frame of the "
     "run plus 'origin'); R: world-to-camera rotation, OpenCV camera frame (x right, y down, "
-    "z forward), X_cam = R (X - C); camera: full-resolution intrinsics, pixels in OpenCV's "
+    "z forward), X_cam = R (X - C); camera: intrinsics at the image file's own size, pixels in OpenCV's "
     "convention (centre of the top-left pixel at 0, 0); yaw/pitch/roll in degrees as "
     "zedmap_gis.geometry.rotation_from_ypr (pitch -90 = nadir)"
 )
 
 
 def final_cameras(products: Products) -> dict[int, CameraModel]:
-    """Each posed frame's full-resolution camera: from the latest successful window that
-    adjusted it (refined intrinsics), else the frame's own camera."""
-    return window_cameras({f.index: f for f in products.frames}, products.windows)
+    """Each posed frame's camera at its file's own size (a resized copy's pixels, as a GCP
+    list measures them): from the latest successful window that adjusted it (refined
+    intrinsics), else the frame's own camera."""
+    frames = {f.index: f for f in products.frames}
+    cams = window_cameras(frames, products.windows)
+    for i, cam in cams.items():
+        f = frames.get(i)
+        if f is not None and f.file_size is not None:
+            cams[i] = camera_at_size(cam, *f.file_size)
+    return cams
 
 
 def poses_document(products: Products) -> dict[str, Any]:

@@ -88,6 +88,7 @@ class SolvedPoints:
         """``camera``: the full-resolution camera; ``pixel_scale`` full-resolution pixels per
         matching pixel; the limits from ``bundle.max_reprojection_px`` and
         ``bundle.min_triangulation_deg``."""
+        track_frames = [f for f in track_frames if f in sol.poses]  # frames no initialisation could place
         e = np.linalg.norm(sol.residuals, axis=1)
         n = len(sol.points)
         n_obs = np.bincount(obs_point, minlength=n)

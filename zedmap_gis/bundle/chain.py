@@ -45,6 +45,12 @@ class Chain:
         self.kp_pid: dict[int, np.ndarray] = {}  # frame -> keypoint index -> map point id (-1 = none)
         self.posed: dict[int, Pose] = {}  # frame -> pose (model frame)
 
+    def reset(self) -> None:
+        """Forget every frame and tie-point (a new segment: the old model frame does not apply)."""
+        self.map_xyz = np.zeros((0, 3))
+        self.kp_pid.clear()
+        self.posed.clear()
+
     def choose_anchors(self, window: list[int], target: np.ndarray | None, m: int, has_previous: bool) -> list[int]:
         """Pose anchors: the ``m`` adjusted frames nearest to the window.
 

@@ -39,13 +39,19 @@ from .anchors import SolvedPoints, save_anchors
 from .chain import Chain, pairs_to_match
 from .final import FinalAdjustment
 from .flight_adjust import adjust_flight, self_calibrate
+from .gates import gnss_agreement, gnss_contradiction, implausible_attitude
 from .initialise import initialise_window, metadata_pose_of
 from .members import localize_members
 from .problem import RobustSolution, WindowTracks2D, build_problem, refined_intrinsics, solve_robust, window_tracks
 
 
 class WindowError(Exception):
-    """A window cannot be adjusted; its frames fall back to metadata poses (the reason)."""
+    """A window cannot be adjusted (the reason). ``retry``: solving it again from two views
+    (a new start from GNSS, without the pose anchors) may succeed."""
+
+    def __init__(self, reason: str, retry: bool = False) -> None:
+        super().__init__(reason)
+        self.retry = retry
 
 
 class WindowSolver:
@@ -86,6 +92,7 @@ class WindowSolver:
         self.timer = timer
         self.work_dir = work_dir
         self.chain = Chain(store, track_log=[] if keep_tracks or bundle.final_adjustment else None)
+        self.segment = 0  # the current segment of the pose chain (see :meth:`_new_segment`)
         self._pending: tuple[WindowResult, Cluster, dict[int, Frame], SolvedPoints] | None = None
 
     def keep_tracks(self) -> None:
@@ -111,10 +118,21 @@ class WindowSolver:
         try:
             return self._solve(cluster, frames, window, previous, defer_members, t_start)
         except WindowError as failed:
-            return self._fallback(cluster, frames, window, str(failed), t_start)
+            if not failed.retry:
+                return self._fallback(cluster, frames, window, str(failed), t_start)
+            first = str(failed)
+        self.log("window_rejected", level="warning", cluster=cluster.id, reason=first,
+                 message=f"cluster {cluster.id}: window rejected ({first}); solving it again from two views")
+        try:
+            result = self._solve(cluster, frames, window, None, defer_members, t_start)
+        except WindowError as again:
+            return self._fallback(cluster, frames, window, f"{first}; from two views: {again}", t_start)
+        result.stats.rejected = first
+        return result
 
     def _solve(self, cluster: Cluster, frames: dict[int, Frame], window: list[int], previous: WindowResult | None,
                defer_members: bool, t_start: float) -> WindowResult:
+        """One attempt; ``previous`` ``None`` starts from two views (no pose anchors)."""
         camera = self.flight.camera
         # While the focal length is refined (anchored windows, guessed intrinsics) the carried
         # tie-points are held fixed, and fewer anchors serve better (docs/tuning.md#bundle).
@@ -128,14 +146,35 @@ class WindowSolver:
         n_carried = int(np.isfinite(carried[:, 0]).sum())
         poses, points, anchors = self._initialise(cluster, frames, t2d, pairs, anchors, carried, n_carried)
         refine = refined_intrinsics(self.bundle.refine_intrinsics, camera, anchored=bool(anchors))
-        wp = build_problem(t2d, poses, points, carried, anchors, frames, self.georef, self.bundle, camera,
-                           refine, holding)
-        if isinstance(wp, str):
-            raise WindowError(wp)
-        rs = self._adjust(wp)
-        stats = self._gate(rs, t2d, t_start, "pnp-on-anchors" if anchors else "two-view", n_carried, refine)
+        try:
+            wp = build_problem(t2d, poses, points, carried, anchors, frames, self.georef, self.bundle, camera,
+                               refine, holding)
+            if isinstance(wp, str):
+                raise WindowError(wp)
+            rs = self._adjust(wp)
+            if cluster.middle not in rs.solution.poses:
+                raise WindowError(f"the middle frame {cluster.middle} could not be posed")
+            stats = self._gate(rs, t2d, t_start, "pnp-on-anchors" if anchors else "two-view", n_carried, refine)
+            self._check_geometry(rs, frames)
+        except WindowError as exc:  # an anchored window may succeed from two views
+            raise WindowError(str(exc), retry=bool(anchors)) from None
+        if not anchors and self.chain.posed and self._without_gnss(window, frames):
+            self._new_segment(cluster)
         full_cam = self._commit(rs, t2d, frames, carried, anchors, window, camera)
         return self._result(cluster, frames, rs, t2d, stats, full_cam, defer_members, t_start)
+
+    def _without_gnss(self, window: list[int], frames: dict[int, Frame]) -> bool:
+        """Whether a two-view start of ``window`` had no GNSS to tie it to the earlier windows."""
+        return sum(frames[f].position is not None for f in window) < 2
+
+    def _new_segment(self, cluster: Cluster) -> None:
+        """The chain broke where nothing ties the new window to the earlier ones (no GNSS): it
+        starts a new segment in a model frame of its own, and the old chain is dropped."""
+        self.segment += 1
+        self.chain.reset()
+        self.log("segment_started", level="warning", cluster=cluster.id, segment=self.segment,
+                 message=f"cluster {cluster.id}: the pose chain broke without GNSS to bridge it: segment "
+                         f"{self.segment} starts here (ground control can georeference it)")
 
     def _match(self, cluster: Cluster, frames: dict[int, Frame], window: list[int], anchors: list[int],
                camera: CameraModel) -> tuple[WindowTracks2D, dict[tuple[int, int], Any]]:
@@ -210,6 +249,19 @@ class WindowSolver:
                 f"points={len(sol.points)}{'; ' + sol.message if sol.message else ''})")
         return stats
 
+    def _check_geometry(self, rs: RobustSolution, frames: dict[int, Frame]) -> None:
+        """The geometry gates (:mod:`.gates`): a window whose baselines or centres contradict
+        GNSS, or whose cameras look implausibly, is rejected."""
+        poses, fixed = rs.solution.poses, rs.problem.fixed
+        agreement = gnss_agreement(poses, fixed, frames, self.georef, self.bundle)
+        self.log("window_gnss_agreement", baseline_sigmas=round(agreement.baseline, 2),
+                 centre_sigmas=None if agreement.centre is None else round(agreement.centre, 2),
+                 frames=agreement.frames)
+        reason = gnss_contradiction(agreement, self.bundle.gnss_gate_k) or \
+            implausible_attitude(poses, fixed, frames, self.georef, self.bundle)
+        if reason is not None:
+            raise WindowError(reason)
+
     def _commit(self, rs: RobustSolution, t2d: WindowTracks2D, frames: dict[int, Frame], carried: np.ndarray,
                 anchors: list[int], window: list[int], camera: CameraModel) -> CameraModel:
         """Hand the solved window on: the refined camera to the flight, its frames to the
@@ -260,7 +312,7 @@ class WindowSolver:
         result = WindowResult(
             cluster=cluster.id, poses=result_poses, localized={}, stats=stats, points=sol.points,
             point_colors=colors, residuals=sol.residuals, anchors=anchors_mid, fixed=sorted(fixed),
-            fallback=False, camera=full_cam, frame_anchors=frame_anchors,
+            fallback=False, camera=full_cam, frame_anchors=frame_anchors, segment=self.segment,
         )
         self._pending = (result, cluster, frames, points)
         if not defer_members:
@@ -335,6 +387,7 @@ class WindowSolver:
             fixed=[],
             fallback=True,
             camera=self.flight.camera,
+            segment=self.segment,
         )
 
 

@@ -19,12 +19,15 @@ STAGE_FLAGS = (
     ("--workers", "executor", "workers", int, "executor threads/processes"),
     ("--width", "depth", "width", int, "processing width of the depth model (pixels)"),
     ("--device", "depth", "device", str, "depth device: auto, cpu or cuda"),
-    ("--depth-frames", "depth", "frames", str, "frames given a depth map: middle (the paper), window or all"),
+    ("--depth-frames", "depth", "frames", str, "frames given a depth map: cover (default: the middle plus frames "
+     "that map ground no map covers yet), middle (the paper), window or all"),
     ("--features", "matcher", "max_features", int, "features per frame"),
     ("--match-scale", "matching", "downsample", float, "scale of the image used for features (0.5 = half)"),
     ("--match-width", "matching", "max_width", int, "cap on the width of the image used for features (pixels)"),
     ("--match-min-width", "matching", "min_width", int, "floor on the width of the image used for features (pixels)"),
     ("--dsm-cell", "products", "dsm_cell", float, "DSM cell size in metres (0 = about 2 x GSD)"),
+    ("--dsm-fill", "products", "dsm_fill_m", float, "interpolate DSM gaps up to about twice this wide "
+     "(metres; 0 = none)"),
     ("--min-overlap", "clustering", "min_overlap", float, "footprint overlap that closes a cluster"),
     ("--max-frames", "clustering", "max_frames", int, "longest cluster in frames"),
     ("--crs", "input", "crs", str, "output CRS: auto (UTM zone of the first fix) or e.g. EPSG:32633"),

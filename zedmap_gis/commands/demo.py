@@ -37,6 +37,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--strips", type=int, default=2, help="flight strips (default 2)")
     p.add_argument("--width", type=int, default=1024, help="frame width in pixels (default 1024)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated world")
+    p.add_argument("--platform", choices=("multirotor", "fixed-wing"), default="multirotor",
+                   help="simulated platform: multirotor (gimballed nadir camera; default) or fixed-wing "
+                        "(camera fixed to the airframe, banked turns, lower overlap; see zedmap simulate)")
+    p.add_argument("--relief", type=float, default=0.0, metavar="M",
+                   help="large-scale relief of the simulated ground, peak to peak in m (default 0)")
+    p.add_argument("--no-camera-file", action="store_true",
+                   help="map without the simulator's camera.json (intrinsics from the EXIF)")
     p.add_argument("--control", type=int, default=0, metavar="N",
                    help="use N of the simulated markers, spread over the area, as ground control points "
                         "(control.gcp); the others stay check points for the marker distances (default 0: "
@@ -96,10 +103,12 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     out = Path(args.output)
     t0 = time.monotonic()
     flight_dir = out / "flight"
-    params = SimParams(frames=args.frames, strips=args.strips, width=args.width,
-                       height=int(round(args.width * 0.75)), seed=args.seed)
+    make = SimParams.fixed_wing if args.platform == "fixed-wing" else SimParams
+    params = make(frames=args.frames, strips=args.strips, width=args.width,
+                  height=int(round(args.width * 0.75)), seed=args.seed, relief_m=args.relief,
+                  write_camera_file=not args.no_camera_file).validate()
     if not args.quiet:
-        print(f"zedmap demo: simulating {args.frames} frames ({args.strips} strips, "
+        print(f"zedmap demo: simulating {args.frames} {args.platform} frames ({args.strips} strips, "
               f"{params.width}x{params.height} px) into {flight_dir}", file=sys.stderr)
     sim = simulate(flight_dir, params, progress=progress)
     t_sim = time.monotonic() - t0
@@ -108,7 +117,7 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
     over = parse_overrides(args.set)
     over.setdefault("input", {}).update(
         images=str(sim.images_dir), gnss=str(sim.gnss_csv) if sim.gnss_csv else None,
-        camera=str(sim.camera_json), markers=str(sim.gcp_list),
+        camera=str(sim.camera_json) if sim.camera_json else None, markers=str(sim.gcp_list),
     )
     if args.control:
         from ..georef.control import choose_control_points

@@ -17,10 +17,18 @@ examples:
   zedmap simulate sim --frames 12 --width 1024 --height 768 --seed 3
   zedmap simulate sim --gnss-sigma 0.5,1 --gnss-bias 3,-2,5 --jitter 2
   zedmap simulate sim --no-gnss --exposure-sigma 0.3 --motion-blur 3
+  zedmap simulate sim --platform fixed-wing --relief 30 --width 1024 --height 768
+  zedmap simulate sim --platform fixed-wing --bank 40 --no-camera-file --no-focal-plane
 
-writes OUT/images/*.JPG (EXIF + DJI-like XMP), OUT/gnss.csv, OUT/camera.json,
-OUT/gcp_list.txt and OUT/truth/ (poses.json, dsm.tif, ortho.tif, depth/*.npy,
-markers.csv). The same seed and options give byte-identical files.
+writes OUT/images/*.JPG (EXIF + DJI-like XMP; a fixed-wing's: a compact camera's
+EXIF, no XMP), OUT/gnss.csv, OUT/camera.json, OUT/gcp_list.txt and OUT/truth/
+(poses.json, dsm.tif, ortho.tif, depth/*.npy, markers.csv). The same seed and
+options give byte-identical files.
+
+--platform fixed-wing flies the camera fixed to the airframe (no gimbal), with
+banked turns between the strips in which frames are still taken, and starts
+from the fixed-wing defaults: 30 frames, 3 strips, 80 m, overlaps 0.6 and 0.3,
+attitude jitter 3,2,2 degrees, track jitter 1.5,1 m (any option overrides them).
 """
 
 
@@ -41,6 +49,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     p.add_argument("out", metavar="OUT", help="output folder (created if needed)")
     g = p.add_argument_group("flight")
+    g.add_argument("--platform", choices=("multirotor", "fixed-wing"),
+                   help="multirotor (gimballed nadir camera; default) or fixed-wing (see below)")
     g.add_argument("--frames", metavar="N", help="number of frames (default 20)")
     g.add_argument("--strips", metavar="S", help="number of strips, flown as a serpentine (default 2)")
     g.add_argument("--altitude", metavar="M", help="height above the take-off ground, m (default 60)")
@@ -54,6 +64,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="one-sigma attitude jitter in degrees: one value, or roll,pitch,yaw (default 1)",
     )
     g.add_argument("--position-jitter", metavar="H,V", help="one-sigma true track deviation, m (0.5,0.3)")
+    g.add_argument("--speed", metavar="M/S", help="fixed-wing: ground speed in m/s (12)")
+    g.add_argument("--bank", metavar="DEG", help="fixed-wing: bank angle of the turns, degrees (35)")
+    g.add_argument("--body-pitch", metavar="DEG", help="fixed-wing: nose-up pitch in level flight (3)")
     g = p.add_argument_group("GNSS and IMU")
     g.add_argument("--gnss-sigma", metavar="H,V", help="GNSS noise, horizontal,vertical sigma in m (2,3)")
     g.add_argument("--gnss-bias", metavar="E,N,U", help="constant GNSS error in m (default 0,0,0)")
@@ -74,21 +87,35 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     g.add_argument("--noise", metavar="DN", help="sensor noise sigma, 8-bit levels (1)")
     g.add_argument("--jpeg-quality", metavar="Q", help="JPEG quality 1-100 (92)")
     g.add_argument("--supersample", metavar="S", help="rays per pixel along each axis, 1-4 (1)")
+    g.add_argument("--exif", choices=("auto", "dji", "compact"),
+                   help="EXIF style: dji (35 mm focal length, DJI XMP), compact (focal length in mm "
+                        "and focal-plane resolution, no XMP); auto: dji, compact for a fixed-wing")
+    g.add_argument("--no-focal-plane", action="store_true",
+                   help="compact EXIF without FocalPlaneXResolution (sensor width from a database)")
     g = p.add_argument_group("scene")
     g.add_argument("--crs", metavar="CRS", help="projected CRS of the world (default EPSG:32633)")
     g.add_argument("--lat", metavar="DEG", help="latitude of the scene centre (47.07)")
     g.add_argument("--lon", metavar="DEG", help="longitude of the scene centre (15.44)")
     g.add_argument("--base-elevation", metavar="M", help="mean terrain elevation above sea level (350)")
-    g.add_argument("--relief", metavar="M", help="terrain relief, peak to peak in m (6)")
+    g.add_argument("--relief", metavar="M",
+                   help="large-scale relief over the flight area, peak to peak in m: a slope and "
+                        "hills (default 0)")
+    g.add_argument("--relief-slope", metavar="F", help="share of the relief in the slope, 0-1 (0.5)")
+    g.add_argument("--rolling", metavar="M", help="rolling terrain, peak to peak in m (6)")
     g.add_argument("--buildings", metavar="PER_HA", help="buildings per hectare (9)")
     g.add_argument("--building-height", metavar="LO,HI", help="building heights in m (3,25)")
     g.add_argument("--trees", metavar="PER_HA", help="trees per hectare (40)")
     g.add_argument("--markers", metavar="N", help="number of checker markers (12)")
-    g.add_argument("--resolution", metavar="M", help="cell of the world and truth rasters (GSD/2)")
+    g.add_argument("--resolution", metavar="M",
+                   help="cell of the world and truth rasters (GSD/2; fixed-wing 3/4 GSD)")
+    g.add_argument("--view-limit", metavar="DEG",
+                   help="off-nadir angle the detailed world covers; beyond it bare ground (fixed-wing 45)")
     g.add_argument("--seed", metavar="K", help="random seed (default 0)")
     g = p.add_argument_group("outputs")
     g.add_argument("--no-depth", action="store_true", help="skip the per-frame truth depth maps")
     g.add_argument("--no-truth-rasters", action="store_true", help="skip truth/dsm.tif and ortho.tif")
+    g.add_argument("--no-camera-file", action="store_true",
+                   help="write no camera.json (intrinsics from the EXIF only)")
     g.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.set_defaults(func=run)
 
@@ -120,6 +147,7 @@ def _numbers(text: str, name: str, counts: tuple[int, ...], pad: int | None = No
 def build_params(args: argparse.Namespace) -> Any:
     """:class:`~zedmap_gis.simulate.SimParams` from parsed CLI arguments (validated)."""
     from ..simulate import SimParams
+    from ..simulate.params import FIXED_WING_DEFAULTS
 
     kw: dict[str, Any] = {}
     ints = {"frames": "frames", "strips": "strips", "width": "width", "height": "height",
@@ -131,8 +159,11 @@ def build_params(args: argparse.Namespace) -> Any:
               "focal_35mm": "focal_35mm", "exposure_sigma": "exposure_sigma_ev",
               "motion_blur": "motion_blur_px", "noise": "noise_sigma", "lat": "center_lat",
               "lon": "center_lon", "base_elevation": "base_elevation_m",
-              "relief": "terrain_relief_m", "buildings": "buildings_per_ha",
-              "trees": "trees_per_ha", "resolution": "scene_resolution_m"}
+              "rolling": "terrain_relief_m", "relief": "relief_m",
+              "relief_slope": "relief_slope", "speed": "speed_mps", "bank": "bank_deg",
+              "body_pitch": "body_pitch_deg", "view_limit": "view_limit_deg",
+              "buildings": "buildings_per_ha", "trees": "trees_per_ha",
+              "resolution": "scene_resolution_m"}
     for arg, field in ints.items():
         v = getattr(args, arg)
         if v is not None:
@@ -170,6 +201,14 @@ def build_params(args: argparse.Namespace) -> Any:
         kw["write_depth"] = False
     if args.no_truth_rasters:
         kw["write_truth_rasters"] = False
+    if args.no_camera_file:
+        kw["write_camera_file"] = False
+    if args.exif is not None:
+        kw["exif_style"] = args.exif
+    if args.no_focal_plane:
+        kw["focal_plane_exif"] = False
+    if args.platform == "fixed-wing":
+        kw = {**FIXED_WING_DEFAULTS, **kw}
     return SimParams(**kw).validate()
 
 
@@ -186,7 +225,8 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         "gsd_m": result.gsd,
         "truth_cell_m": result.cell,
         "gnss_csv": str(result.gnss_csv) if result.gnss_csv else None,
-        "camera": str(result.camera_json),
+        "platform": params.platform,
+        "camera": str(result.camera_json) if result.camera_json else None,
         "gcp_list": str(result.gcp_list),
         "markers": len(result.markers),
         "marker_sightings": len(result.observations),
@@ -198,7 +238,8 @@ def run(args: argparse.Namespace, progress: Progress) -> int:
         sys.stdout.write("\n")
     elif not args.quiet:
         print(
-            f"simulated {summary['frames']} frames of {result.camera.width}x{result.camera.height} "
+            f"simulated {summary['frames']} {params.platform} frames of "
+            f"{result.camera.width}x{result.camera.height} "
             f"(GSD {100 * result.gsd:.1f} cm) in {result.crs} -> {result.out_dir} "
             f"({summary['markers']} markers, {summary['marker_sightings']} sightings; "
             f"truth in {result.truth_dir.name}/, {summary['seconds']} s)"

@@ -15,7 +15,7 @@ from ..errors import ConfigError
 #: length (one scale for fx and fy), the principal point and the Brown distortion coefficients.
 INTRINSIC_NAMES = ("f", "k1", "k2", "cx", "cy", "p1", "p2", "k3")
 
-DEPTH_FRAMES = ("middle", "window", "all")
+DEPTH_FRAMES = ("cover", "middle", "window", "all")
 
 
 @dataclass
@@ -111,7 +111,13 @@ class BundleConfig:
     the spread around straight down without one; ``final_adjustment`` adjusts
     every window together at the end (up to ``final_max_frames`` frames),
     refining ``final_intrinsics`` (comma-separated subset of k1, k2, k3, cx, cy,
-    p1, p2) when the windows refine intrinsics. See ``docs/tuning.md#bundle``.
+    p1, p2) when the windows refine intrinsics. Geometry gates of a solved
+    window (0 = off): ``gnss_gate_k`` the GNSS sigmas by which its baselines may
+    contradict GNSS (its centres: twice that); ``max_gimbal_error_deg`` how far a frame may
+    look from its gimbal's axis; ``max_tilt_deg`` how far from straight down a
+    frame without a gimbal may look. A window failing one is solved again from
+    two views, else its frames fall back to GNSS poses and get no depth map.
+    See ``docs/tuning.md#bundle``.
     """
 
     huber_px: float = 1.5
@@ -132,8 +138,13 @@ class BundleConfig:
     final_adjustment: bool = False
     final_max_frames: int = 500
     final_intrinsics: str = "k1,k2"
+    gnss_gate_k: float = 5.0
+    max_gimbal_error_deg: float = 15.0
+    max_tilt_deg: float = 60.0
 
     def check(self) -> None:
+        if min(self.gnss_gate_k, self.max_gimbal_error_deg, self.max_tilt_deg) < 0:
+            raise ConfigError("bundle: gnss_gate_k, max_gimbal_error_deg and max_tilt_deg must be 0 (off) or more")
         if not 0 <= self.anchor_frames <= 5:
             raise ConfigError(f"bundle.anchor_frames must be 0 to 5, not {self.anchor_frames}")
         if not 0 <= self.held_anchor_frames <= 5:
@@ -164,24 +175,38 @@ class DepthConfig:
 
     ``width`` the processing width (pixels); ``device`` ``auto``, ``cpu`` or
     ``cuda`` (``auto`` asks torch only for a model that can use a GPU);
-    ``seed`` for stochastic models; ``frames`` ``middle`` (the paper's),
-    ``window`` (also its two bundle-adjusted neighbours) or ``all`` (also the
-    cluster's PnP-posed members); ``partners`` the middle frame's stereo
+    ``seed`` for stochastic models; ``frames`` ``cover`` (the middle frame plus
+    the cluster's posed frames that each add at least ``cover_gain`` of their
+    footprint of ground two or more frames see and no map covers yet,
+    :class:`zedmap_gis.depth.DepthCover`), ``middle`` (the paper's: one map per
+    cluster), ``window`` (also its two bundle-adjusted neighbours) or ``all``
+    (also the cluster's PnP-posed members); ``partners`` the middle frame's stereo
     partners (its window neighbours, then members, then pose anchors);
     ``max_waiting`` load shedding behind a live stream (0 = off; ``zedmap
     watch --live`` sets 1): when more maps than this wait for the depth
     worker, the oldest waiting ones are skipped, but only maps of frames that
-    arrived before the newest frame. See ``docs/tuning.md#depth``.
+    arrived before the newest frame. Checks (0 = off): a frame tilted more
+    than ``max_tilt_deg`` from straight down gets no map (an oblique frame in a
+    turn); a map is not fused when it lies more than ``max_map_offset_m``
+    metres above or below the maps fused so far, or disagrees with its anchors
+    by more than ``max_anchor_error`` of their depth (median). See
+    ``docs/tuning.md#depth``.
     """
 
     width: int = 1024
     device: str = "auto"
     seed: int = 0
-    frames: str = "middle"
+    frames: str = "cover"
     partners: int = 2
     max_waiting: int = 0
+    cover_gain: float = 0.10
+    max_tilt_deg: float = 30.0
+    max_map_offset_m: float = 5.0
+    max_anchor_error: float = 0.10
 
     def check(self) -> None:
+        if min(self.max_tilt_deg, self.max_map_offset_m, self.max_anchor_error) < 0:
+            raise ConfigError("depth: max_tilt_deg, max_map_offset_m and max_anchor_error must be 0 (off) or more")
         if self.frames not in DEPTH_FRAMES:
             raise ConfigError(f"depth.frames must be one of {', '.join(DEPTH_FRAMES)}, not {self.frames!r}")
         if self.partners < 1:
@@ -190,6 +215,9 @@ class DepthConfig:
             raise ConfigError(f"depth.max_waiting must be 0 (off) or more, not {self.max_waiting}")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ConfigError(f"depth.device must be auto, cpu or cuda, not {self.device!r}")
+        if not 0.0 < self.cover_gain < 1.0:
+            raise ConfigError(f"depth.cover_gain must be a fraction of a footprint between 0 and 1, "
+                              f"not {self.cover_gain}")
 
 
 @dataclass
@@ -220,18 +248,24 @@ class ControlConfig:
 class ProductsConfig:
     """Which writers run, the DSM grid and live previews.
 
-    ``dsm_cell`` metres (0 = about twice the working GSD); ``preview_every``
+    ``dsm_cell`` metres (0 = about twice the working GSD); ``dsm_fill_m`` gaps
+    in the DSM that a disc of this radius (metres) closes are interpolated
+    (0 = none; ``dsm_count`` stays 0 there); ``preview_every``
     rewrite the live DSM/ortho previews of ``zedmap watch`` every N fused depth
     maps (0 = never).
     """
 
     writers: list[str] = field(default_factory=lambda: ["cog", "laz", "geojson", "poses", "report"])
     dsm_cell: float = 0.0
+    dsm_fill_m: float = 0.0
     preview_every: int = 3
 
     def check(self) -> None:
         if self.dsm_cell < 0:
             raise ConfigError(f"products.dsm_cell must be 0 (auto) or positive metres, not {self.dsm_cell}")
+        if self.dsm_fill_m < 0:
+            raise ConfigError(f"products.dsm_fill_m must be 0 (no gap filling) or positive metres, "
+                              f"not {self.dsm_fill_m}")
 
 
 #: Core sections in file order, and their dataclasses.

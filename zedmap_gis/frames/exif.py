@@ -15,6 +15,7 @@ from PIL import Image, UnidentifiedImageError
 
 from ..errors import FrameError
 from ..model import Attitude, Frame, GnssFix
+from .sensors import clean_text
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".tif", ".tiff"}
 
@@ -23,6 +24,11 @@ _MAKE, _MODEL, _DATETIME, _ORIENTATION = 0x010F, 0x0110, 0x0132, 0x0112
 _EXIF_IFD, _GPS_IFD = 0x8769, 0x8825
 _DATETIME_ORIGINAL, _SUBSEC_ORIGINAL = 0x9003, 0x9291
 _FOCAL_LENGTH, _FOCAL_35MM = 0x920A, 0xA405
+_PIXEL_X, _PIXEL_Y = 0xA002, 0xA003
+_FOCAL_PLANE_XRES, _FOCAL_PLANE_UNIT = 0xA20E, 0xA210
+#: FocalPlaneResolutionUnit as EXIF and exiftool read it -> millimetres per unit
+#: (2 inch, the EXIF default; 3 cm; 4 mm; 5 micrometre).
+MM_PER_UNIT = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
 _GPS_LAT_REF, _GPS_LAT, _GPS_LON_REF, _GPS_LON, _GPS_ALT_REF, _GPS_ALT = 1, 2, 3, 4, 5, 6
 
 _XMP_NUMBER = r"([+-]?\d+(?:\.\d*)?(?:[eE][+-]?\d+)?)"
@@ -118,12 +124,30 @@ def _check_decodes(img: Image.Image, path: Path) -> None:
         raise FrameError(f"image data is truncated or corrupt ({exc})", path) from None
 
 
-def read_frame(path: str | Path) -> Frame:
+def _focal_plane_density(exif_ifd: dict) -> float | None:
+    """FocalPlaneXResolution in pixels per millimetre (``None`` when absent or unusable)."""
+    raw = exif_ifd.get(_FOCAL_PLANE_XRES)
+    if raw is None:
+        return None
+    try:
+        per_unit = _rational(raw)
+        unit = exif_ifd.get(_FOCAL_PLANE_UNIT, 2)
+        unit = int(unit[0] if isinstance(unit, (tuple, list)) else unit)
+    except (TypeError, ValueError, ZeroDivisionError, IndexError):
+        return None
+    mm = MM_PER_UNIT.get(unit)
+    if mm is None or not per_unit > 0 or per_unit != per_unit:
+        return None
+    return per_unit / mm
+
+
+def read_frame(path: str | Path, decode: bool = True) -> Frame:
     """Read a frame's size and metadata. Raises :class:`FrameError` for unusable files.
 
     GNSS comes from the EXIF GPS block (latitude/longitude in degrees, altitude
     in metres as recorded, negative below the reference when ``GPSAltitudeRef``
     is 1); attitude and relative altitude from DJI's XMP when present.
+    ``decode=False`` reads the header only (no check of the image data: a scan).
     """
     path = Path(path)
     if not path.is_file():
@@ -148,7 +172,8 @@ def read_frame(path: str | Path) -> Frame:
         else:
             warn = None
         xmp = _xmp_text(img, path)
-        _check_decodes(img, path)
+        if decode:
+            _check_decodes(img, path)
 
     frame = Frame(path=path, name=path.name, width=width, height=height)
     if warn:
@@ -156,8 +181,8 @@ def read_frame(path: str | Path) -> Frame:
     if not exif:
         frame.warnings.append("image has no EXIF metadata")
 
-    frame.make = (str(exif.get(_MAKE)).strip("\x00 ") or None) if exif.get(_MAKE) else None
-    frame.model = (str(exif.get(_MODEL)).strip("\x00 ") or None) if exif.get(_MODEL) else None
+    frame.make = clean_text(exif.get(_MAKE))
+    frame.model = clean_text(exif.get(_MODEL))
     if exif.get(_ORIENTATION) not in (None, 1):
         frame.warnings.append(
             f"EXIF orientation {exif.get(_ORIENTATION)} ignored: pixels are used as stored"
@@ -173,15 +198,22 @@ def read_frame(path: str | Path) -> Frame:
             frame.focal_mm = f if f > 0 else None
         except (ZeroDivisionError, TypeError, ValueError):
             pass
-    ew, eh = exif_ifd.get(0xA002), exif_ifd.get(0xA003)
-    if isinstance(ew, int) and isinstance(eh, int) and ew > 0 and eh > 0 and (ew, eh) != (width, height):
-        frame.warnings.append(
-            f"EXIF says {ew}x{eh} but the pixels are {width}x{height} (rotated or resized after "
-            "capture?): the stored pixels are used"
-        )
+    ew, eh = exif_ifd.get(_PIXEL_X), exif_ifd.get(_PIXEL_Y)
+    if isinstance(ew, int) and isinstance(eh, int) and ew > 0 and eh > 0:
+        frame.exif_size = (ew, eh)
+        if (ew, eh) != (width, height):
+            frame.warnings.append(
+                f"EXIF says {ew}x{eh} but the pixels are {width}x{height} (rotated or resized after "
+                "capture?): the stored pixels are used"
+            )
+    frame.focal_plane_px_per_mm = _focal_plane_density(exif_ifd)
     f35 = exif_ifd.get(_FOCAL_35MM)
     if f35:
-        frame.focal_35mm = float(f35)
+        try:
+            f35 = _rational(f35)
+            frame.focal_35mm = f35 if f35 > 0 else None
+        except (ZeroDivisionError, TypeError, ValueError):
+            pass
 
     gps = exif.get_ifd(_GPS_IFD) if exif else {}
     if gps.get(_GPS_LAT) and gps.get(_GPS_LON):

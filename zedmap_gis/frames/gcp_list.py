@@ -5,8 +5,8 @@ The first non-comment line is the CRS of the marker coordinates
 ``geo_x geo_y geo_z im_x im_y image_name [gcp_name] [extra fields...]`` with
 ``#`` starting a comment. Coordinates are metres in that CRS (longitude,
 latitude in degrees for a geographic CRS; heights are never transformed);
-``im_x im_y`` are pixels of the full-resolution image in OpenCV's convention
-(centre of the top-left pixel at 0, 0). Lines without a name are grouped by
+``im_x im_y`` are pixels of the image file as it is (a resized copy's own pixels)
+in OpenCV's convention (centre of the top-left pixel at 0, 0). Lines without a name are grouped by
 their coordinates.
 """
 

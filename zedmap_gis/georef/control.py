@@ -24,6 +24,7 @@ import numpy as np
 
 from ..errors import ZedmapError
 from ..frames.gcp_list import GcpList, parse_gcp_list
+from ..frames.intrinsics import camera_at_size
 from ..model import CameraModel, Frame, LocalFrame, Pose
 from .markers import PosedFrame, PoseSet, triangulate_markers
 from .similarity import ControlObservation
@@ -78,7 +79,8 @@ def control_observations(
     positions in the project frame (CRS minus the local origin, metres).
 
     ``poses`` are model-frame poses (world-to-camera ``R``, centre ``C``) of the
-    bundle-adjusted and localized frames, ``cameras`` their full-resolution cameras;
+    bundle-adjusted and localized frames, ``cameras`` their cameras in the flight's pixel
+    grid (moved to a resized copy's own size, which its GCP-list pixels are in);
     ``log`` receives a one-line warning about observations outside their image.
     Returns the observations and, for every control marker, a record: ``status``
     (``"control"``, or ``"unused"`` with a ``reason``), ``n_views``,
@@ -92,6 +94,8 @@ def control_observations(
         f, cam = frames.get(i), cameras.get(i)
         if f is None or cam is None:
             continue
+        if f.file_size is not None:  # a resized copy: the GCP list has the file's own pixels
+            cam = camera_at_size(cam, *f.file_size)
         posed[f.name] = PosedFrame(name=f.name, pose=pose, camera=cam, index=i)
     names = control.control_names
     sub = GcpList(crs=control.gcp.crs, path=control.gcp.path,

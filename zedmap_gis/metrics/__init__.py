@@ -10,6 +10,8 @@
 * :mod:`.markers` GCP-list parsing, marker triangulation with the final
   poses, horizontal/vertical separation errors between marker pairs.
 * :mod:`.cloud` cloud-to-cloud distances against a reference point cloud.
+* :mod:`.coverage` the ground two or more frames see (footprints cast from the
+  solved poses) and the fraction of it a DSM covers.
 
 Every length is in metres, every relative error in percent, and every
 function returns JSON-ready dicts (NaN where a value is undefined).
@@ -17,6 +19,7 @@ function returns JSON-ready dicts (NaN where a value is undefined).
 
 from .cloud import cloud_to_cloud, distance_stats
 from .comparison import compare_dsm
+from .coverage import GroundPlane, frame_footprint, multi_view_area, run_coverage, seen_ground_coverage
 from .heights import heights_of
 from .markers import evaluate_markers, parse_gcp_list, read_poses, separation_errors, triangulate
 from .masks import hull_mask, local_std
@@ -26,20 +29,25 @@ from .statistics import NMAD_FACTOR, nmad
 
 __all__ = [
     "NMAD_FACTOR",
+    "GroundPlane",
     "aggregate_max",
     "cloud_to_cloud",
     "compare_dsm",
     "distance_stats",
     "dsm_quality",
     "evaluate_markers",
+    "frame_footprint",
     "heights_of",
     "hull_mask",
     "local_std",
+    "multi_view_area",
     "nmad",
     "parse_gcp_list",
     "perfect_dsm",
     "read_poses",
     "reference_surface",
+    "run_coverage",
+    "seen_ground_coverage",
     "separation_errors",
     "triangulate",
 ]

@@ -84,6 +84,17 @@ class CameraModel:
             xn = distort_normalized(xn, self.k1, self.k2, self.p1, self.p2, self.k3)
         return np.column_stack([self.fx * xn[:, 0] + self.cx, self.fy * xn[:, 1] + self.cy])
 
+    def border_pixels(self, per_side: int = 8) -> np.ndarray:
+        """The image border (4 * ``per_side``, 2) pixels, clockwise from the top-left corner."""
+        w, h = self.width - 1.0, self.height - 1.0
+        t = np.linspace(0.0, 1.0, per_side, endpoint=False)
+        return np.concatenate([
+            np.column_stack([t * w, np.zeros_like(t)]),
+            np.column_stack([np.full_like(t, w), t * h]),
+            np.column_stack([w - t * w, np.full_like(t, h)]),
+            np.column_stack([np.zeros_like(t), h - t * h]),
+        ])
+
     def pixel_rays(self, uv: np.ndarray) -> np.ndarray:
         """Distorted pixels (N, 2) to undistorted normalised rays (N, 3) with z = 1.
 

@@ -47,6 +47,14 @@ class Frame:
     ``index`` is the position in the stream (0-based). ``position`` is the GNSS
     fix in the local world frame (metres), filled in by the runner once the
     project's CRS is known; ``None`` without GNSS.
+
+    ``width`` x ``height`` is the pixel grid the pipeline works in: the flight's
+    reference size. A uniformly resized copy keeps its own size in ``file_size``
+    (``None`` when the file has the reference size): its features, depth views and
+    camera are in the reference grid, its GCP-list pixels and ``poses.json`` camera
+    in the file's (:attr:`file_scale`). EXIF fields for the intrinsics:
+    ``focal_plane_px_per_mm`` (FocalPlaneXResolution over its unit) is the
+    sensor's pixel density for an image ``exif_size`` (PixelX/YDimension) large.
     """
 
     path: Path
@@ -62,6 +70,9 @@ class Frame:
     relative_altitude: float | None = None
     gimbal: Attitude | None = None
     flight: Attitude | None = None
+    focal_plane_px_per_mm: float | None = None
+    exif_size: tuple[int, int] | None = None
+    file_size: tuple[int, int] | None = None
     camera: CameraModel | None = None
     index: int = -1
     position: np.ndarray | None = None
@@ -78,6 +89,17 @@ class Frame:
             return self.flight.yaw
         return None
 
+    @property
+    def pixel_size(self) -> tuple[int, int]:
+        """The file's own size (pixels): ``file_size``, else ``width`` x ``height``."""
+        return self.file_size or (self.width, self.height)
+
+    @property
+    def file_scale(self) -> tuple[float, float]:
+        """(x, y) file pixels per working pixel, edge-aligned: ``u_file + 0.5 = (u + 0.5) * sx``."""
+        fw, fh = self.pixel_size
+        return fw / self.width, fh / self.height
+
     def summary(self) -> dict[str, Any]:
         """JSON-ready description (for logs and GeoJSON properties)."""
         return {
@@ -85,6 +107,8 @@ class Frame:
             "name": self.name,
             "width": self.width,
             "height": self.height,
+            "file_size": list(self.file_size) if self.file_size else None,
+            "camera_source": self.camera.source if self.camera else None,
             "capture_time": self.capture_time.isoformat() if self.capture_time else None,
             "make": self.make,
             "model": self.model,

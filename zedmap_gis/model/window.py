@@ -108,6 +108,7 @@ class BAStats:
     seconds: float = 0.0
     status: str = "ok"
     message: str = ""
+    rejected: str = ""  # why a first solution was rejected (the window was then solved again)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -123,7 +124,10 @@ class WindowResult:
     ``points`` (N, 3) the triangulated tie-points; ``anchors`` the sparse depth
     of the middle frame, ``frame_anchors`` that of every posed frame of the
     cluster (the middle's included); ``fallback`` is true when the window
-    failed and the poses come from GNSS/metadata alone.
+    failed and the poses come from GNSS/metadata alone; ``segment`` numbers the
+    stretch of the pose chain the window belongs to (a flight without GNSS
+    starts a new one where the chain breaks: segments are then unrelated until
+    ground control ties them).
     """
 
     cluster: int
@@ -138,3 +142,4 @@ class WindowResult:
     camera: CameraModel | None = None
     localized: dict[int, Pose] = field(default_factory=dict)
     frame_anchors: dict[int, Anchors] = field(default_factory=dict)
+    segment: int = 0

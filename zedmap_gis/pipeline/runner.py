@@ -28,6 +28,7 @@ from ..flight import FlightState
 from ..georef import Georeferencer, Similarity
 from ..georef.control import GroundControl, load_ground_control
 from ..georef.final import FinalGeoref, final_georeference
+from ..georef.segments import segments_of
 from ..io.atomic import write_json_atomic
 from ..io.geojson import write_clusters_geojson
 from ..matching import FeatureStore
@@ -36,7 +37,7 @@ from ..plugins import Registry
 from ..progress import Progress, silent
 from ..runlog import RunLog
 from ..stages import StageContext, StreamPause
-from .finish import RunOutcome, refuse, write_products
+from .finish import RunOutcome, refuse, tie_segments, write_products
 from .fusion import Fusion
 from .implementations import Implementations
 from .ingest import Ingest
@@ -104,11 +105,13 @@ class Runner:
                               self.stages.depth_devices())
         self.scheduler = DepthScheduler(
             self.stages.executor, depth, config.depth, self.ingest.frames, self.fusion, self.work_dir,
-            self.log, self.timer, self.progress, on_fused=lambda: self.previews.maybe_write())
+            self.log, self.timer, self.progress, on_fused=lambda: self.previews.maybe_write(),
+            georef=lambda: self.georef.similarity)
         self.previews = LivePreviews(self.out_dir, self.fusion, self.scheduler.counts, lambda: self.georef.similarity,
                                      lambda: self.local_frame, config, self.log, self.timer)
         self.prefetch_features = False
         self._final_stats: dict[str, Any] = {"status": "off"}
+        self._segments: list[dict[str, Any]] = []  # segments of a flight without GNSS (see _tie_segments)
         self._georef: FinalGeoref | None = None
         self._finished = False
 
@@ -200,6 +203,11 @@ class Runner:
                  anchors=len(result.anchors) if result.anchors is not None else 0, **result.stats.to_dict())
         if self.stop_after == "ba":
             return
+        if result.fallback:  # metadata poses are metres off: a depth map from them would be wrong
+            self.log("depth_not_made", level="warning", cluster=cluster.id,
+                     message=f"cluster {cluster.id}: no depth map (its window failed: {result.stats.message})")
+            self.scheduler.not_made.append({"cluster": cluster.id, "reason": "window failed"})
+            return
         self.scheduler.submit(cluster, result)
         if defer:
             self.timer.current = cluster.id
@@ -216,7 +224,10 @@ class Runner:
             self.progress.start("depth", None, "depth maps")
 
     def run(self, paths: Iterable[Path | StreamPause], total: int | None = None) -> RunSummary:
-        """Feed every path (a :data:`~zedmap_gis.stages.PAUSE` among them pauses), then finish."""
+        """Feed every path (a :data:`~zedmap_gis.stages.PAUSE` among them pauses), then finish.
+        A list of paths is scanned first (image headers only) for the flight's reference
+        camera and size, the most common one."""
+        self.ingest.prescan(paths)
         self.progress.start("frames", total, "frames")
         self.start_progress()
         try:
@@ -252,6 +263,7 @@ class Runner:
             self.previews.stop()
             if self.config.bundle.final_adjustment and self.windows:
                 self._final_adjustment()
+            self._tie_segments()
             self.features.close()
             self.progress.finish("depth")
             if self.stages.executor is not None:
@@ -270,6 +282,7 @@ class Runner:
             cluster_timings={c: {k: round(v, 4) for k, v in d.items()} for c, d in self.timer.per_cluster.items()},
             products=products, seconds=time.monotonic() - self.t0, frame=self.local_frame,
             depth_maps=list(self.scheduler.records), depth_skipped=list(self.scheduler.skipped),
+            depth_not_made=list(self.scheduler.not_made),
         )
         write_json_atomic(self.out_dir / "run_summary.json", summary.to_dict())
         return summary
@@ -277,7 +290,8 @@ class Runner:
     def _outcome(self) -> RunOutcome:
         return RunOutcome(out_dir=self.out_dir, work_dir=self.work_dir, frames=self.frames, clusters=self.clusters,
                           windows=self.windows, local_frame=self.local_frame, depth_records=self.scheduler.records,
-                          depth_skipped=self.scheduler.skipped, final_adjustment=self._final_stats)
+                          depth_skipped=self.scheduler.skipped, depth_not_made=self.scheduler.not_made,
+                          final_adjustment=self._final_stats, segments=self._segments)
 
     def _final_adjustment(self) -> None:
         """Adjust every window together (``bundle.final_adjustment``), then fuse the saved
@@ -294,6 +308,17 @@ class Runner:
         refuse(self.scheduler.records, self.windows, result.camera, self.fusion)
         self.timer.add("refusion", time.monotonic() - t)
         self._final_stats["refusion_seconds"] = round(time.monotonic() - t, 3)
+
+    def _tie_segments(self) -> None:
+        """A flight without GNSS whose pose chain broke into segments: each is georeferenced by
+        the control points it sees and moved into the project frame (:func:`.finish.tie_segments`)."""
+        lf = self.ingest.local_frame
+        if lf is None or lf.georeferenced or len(segments_of(self.windows)) < 2:
+            return
+        self.solver.localize_pending()
+        self._segments = tie_segments(self.windows, self.frames, self.control, self.config.input.crs,
+                                      self.config.control.reject_k, self.scheduler.records, self.fusion,
+                                      self.georef, self.log)
 
     def final_georef(self) -> FinalGeoref:
         """The final georeference (computed once the run has finished): the similarity model ->

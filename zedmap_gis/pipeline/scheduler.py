@@ -19,11 +19,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from ..bundle.gates import tilt_deg
 from ..config import DepthConfig
-from ..depth import build_request, depth_device, depth_frames, save_depth
+from ..depth import DepthCover, build_request, depth_device, depth_frames, save_depth
 from ..errors import ZedmapError
-from ..model import Cluster, DepthMap, DepthRequest, Frame, WindowResult
+from ..georef import Similarity
+from ..model import Anchors, Cluster, DepthMap, DepthRequest, Frame, WindowResult
 from ..progress import Progress, silent
+from .consistency import MapConsistency, trim_to_ground
 from .fusion import Fusion
 from .summary import StageTimer
 
@@ -56,7 +61,8 @@ class DepthScheduler:
     ``pending``: (cluster, future) of the maps not yet collected; ``records``:
     one record per map made (``cluster``, ``frame``, ``path``, ``valid``,
     ``seconds``, with fusion ``fusion_seconds``); ``skipped``: one record per
-    map skipped to keep up; ``arrived``: frame index -> arrival time
+    map skipped to keep up; ``not_made``: maps not made or not fused (a failed
+    window, an oblique frame, a map that contradicts the map so far); ``arrived``: frame index -> arrival time
     (``time.monotonic()`` s) of frames from a live source. ``fusion`` (``None``
     with ``--stop-after depth``) fuses each map; ``on_fused()`` is called after
     each map is saved and fused, in the thread that did it.
@@ -74,6 +80,7 @@ class DepthScheduler:
         timer: StageTimer | None = None,
         progress: Progress | None = None,
         on_fused: Callable[[], None] = lambda: None,
+        georef: Callable[[], Similarity] = Similarity,
     ) -> None:
         self.executor = executor
         self.in_process = bool(executor.in_process) if executor is not None else True
@@ -86,18 +93,31 @@ class DepthScheduler:
         self.timer = timer or StageTimer()
         self.progress = progress or silent()
         self.on_fused = on_fused
+        self.georef = georef
+        self.consistency = MapConsistency(config.max_map_offset_m, config.max_anchor_error)
+        # id(future) -> the request's anchors and the window's tie-points (out-of-process maps)
+        self._anchors: dict[int, tuple[Anchors, np.ndarray]] = {}
         self.pending: list[tuple[Cluster, Any]] = []
         self.records: list[dict[str, Any]] = []
         self.skipped: list[dict[str, Any]] = []
+        self.not_made: list[dict[str, Any]] = []  # maps not made or rejected (cluster, frame, reason)
         self.arrived: dict[int, float] = {}
         self.counts = MapCounts()
+        # The ground mapped so far, for depth.frames = "cover" (kept across clusters).
+        self.cover = DepthCover(min_gain=config.cover_gain, partners=config.partners)
         self._device: str | None = None  # resolved at the first request
 
     # ------------------------------------------------------------------
     def submit(self, cluster: Cluster, result: WindowResult) -> None:
         """Hand the cluster's depth maps to the executor: one task per frame of
         :func:`zedmap_gis.depth.depth_frames` (``depth.frames``), then shed."""
-        which = depth_frames(cluster, result, self.config.frames)
+        if self.config.frames == "cover":
+            # Oblique frames are left out of the cover, so that others map their ground.
+            tilted = {f for f in cluster.frames if self._tilt(result, f) > self._tilt_limit()}
+            which = depth_frames(cluster, result, "cover", self.cover, usable=lambda f: f not in tilted)
+            self._level_enough(cluster, result, [cluster.middle] if cluster.middle in tilted else [])
+        else:
+            which = self._level_enough(cluster, result, depth_frames(cluster, result, self.config.frames))
         with self.counts.lock:
             self.counts.submitted += len(which)
         if self.in_process:
@@ -105,10 +125,38 @@ class DepthScheduler:
         else:
             from ..tasks import predict_depth
 
-            futures = [self.executor.submit(predict_depth, self.depth.name, self.depth.params,
-                                            self.request(cluster, result, f)) for f in which]
+            futures = []
+            for f in which:
+                request = self.request(cluster, result, f)
+                futures.append(self.executor.submit(predict_depth, self.depth.name, self.depth.params, request))
+                self._anchors[id(futures[-1])] = (request.anchors, result.points)
         self.pending.extend((cluster, fut) for fut in futures)
         self.shed(cluster)
+
+    def _level_enough(self, cluster: Cluster, result: WindowResult, which: list[int]) -> list[int]:
+        """``which`` without the frames tilted more than ``depth.max_tilt_deg`` from straight
+        down (oblique frames in a turn: used for tie-points, not mapped)."""
+        limit = self._tilt_limit()
+        keep = []
+        for f in which:
+            tilt = self._tilt(result, f)
+            if tilt <= limit:
+                keep.append(f)
+                continue
+            record = {"cluster": cluster.id, "frame": f, "reason": f"tilted {tilt:.0f} degrees (limit {limit:g})"}
+            self.not_made.append(record)
+            self.log("depth_not_made", level="warning", **record,
+                     message=f"cluster {cluster.id}: frame {f} not mapped: {record['reason']}")
+        return keep
+
+    def _tilt_limit(self) -> float:
+        """``depth.max_tilt_deg`` (degrees), infinite when 0 (no limit)."""
+        return self.config.max_tilt_deg if self.config.max_tilt_deg > 0 else float("inf")
+
+    def _tilt(self, result: WindowResult, f: int) -> float:
+        """Frame ``f``'s optical axis off straight down in the georeferenced frame (degrees; 0 unposed)."""
+        pose = result.poses.get(f, result.localized.get(f))
+        return tilt_deg(self.georef().R @ pose.R[2]) if pose is not None else 0.0
 
     def request(self, cluster: Cluster, result: WindowResult, frame: int | None = None) -> DepthRequest:
         """The depth request of one frame of ``cluster`` (the middle by default)."""
@@ -116,7 +164,8 @@ class DepthScheduler:
         if self._device is None:
             self._device = depth_device(self.config.device, self.depth.devices)
         request = build_request(cluster, result, self.frames, width=self.config.width, device=self._device,
-                                seed=self.config.seed, reference=frame, partners=self.config.partners)
+                                seed=self.config.seed, reference=frame, partners=self.config.partners,
+                                cover=self.cover if self.config.frames == "cover" else None)
         self.timer.add("depth_load", time.monotonic() - t, cluster.id)
         return request
 
@@ -126,18 +175,31 @@ class DepthScheduler:
         t = time.monotonic()
         depth = self.depth.model.predict(request)
         self.timer.add("depth", time.monotonic() - t, cluster.id)
-        return self._finish(cluster, depth, time.monotonic() - t)
+        return self._finish(cluster, depth, time.monotonic() - t, request.anchors, result.points)
 
-    def _finish(self, cluster: Cluster, depth: DepthMap, seconds: float) -> dict[str, Any]:
-        """Save a map to ``work/`` and fuse it; returns its record. Runs where the map was
-        made (an executor thread, or here for out-of-process workers), so that it is fused,
-        logged and previewed as soon as it is there."""
+    def _finish(self, cluster: Cluster, depth: DepthMap, seconds: float, anchors: Anchors | None = None,
+                ground: np.ndarray | None = None) -> dict[str, Any] | None:
+        """Check a map (:mod:`.consistency`), save it to ``work/`` and fuse it; returns its
+        record, ``None`` for a map rejected by the checks. Runs where the map was made (an
+        executor thread, or here for out-of-process workers), so that it is fused, logged
+        and previewed as soon as it is there."""
         depth.cluster = cluster.id
+        georef = self.georef()
+        trimmed = trim_to_ground(depth, ground, georef) if ground is not None else 0
+        reason = self.consistency.check(depth, anchors, georef)
+        if reason is not None:
+            record = {"cluster": cluster.id, "frame": depth.frame, "reason": reason}
+            self.not_made.append(record)
+            self.log("depth_rejected", level="warning", **record,
+                     message=f"cluster {cluster.id}: depth map of frame {depth.frame} not fused: {reason}")
+            with self.counts.lock:
+                self.counts.done += 1
+            return None
         suffix = "" if depth.frame == cluster.middle else f"_f{depth.frame:05d}"
         path = self.work_dir / f"depth_{cluster.id:04d}{suffix}.npz"
         save_depth(path, depth)
         record = {"cluster": cluster.id, "frame": depth.frame, "path": str(path),
-                  "valid": depth.valid_fraction(), "seconds": seconds}
+                  "valid": depth.valid_fraction(), "seconds": seconds, "trimmed": trimmed}
         if self.fusion is not None:
             record["fusion_seconds"] = self.fusion.integrate(depth)
             self.timer.add("fusion", record["fusion_seconds"], cluster.id)
@@ -203,13 +265,15 @@ class DepthScheduler:
                 if not self.in_process:  # a depth map from an out-of-process worker: fuse it here
                     seconds = float(record.info.get("seconds", float("nan")))
                     self.timer.add("depth", seconds, cluster.id)
-                    record = self._finish(cluster, record, seconds)
+                    record = self._finish(cluster, record, seconds, *self._anchors.pop(id(fut), (None, None)))
             except ZedmapError:
                 raise
             except Exception as exc:
                 logger.debug("depth task failed", exc_info=True)
                 self.log("depth_failed", level="warning", cluster=cluster.id,
                          message=f"cluster {cluster.id}: depth/fusion failed ({type(exc).__name__}: {exc})")
+                continue
+            if record is None:  # rejected by the checks (logged)
                 continue
             self.records.append(record)
             self.log("cluster_timings", cluster=cluster.id,

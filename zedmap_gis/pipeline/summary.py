@@ -64,6 +64,7 @@ class RunSummary:
     cluster_timings: dict[int, dict[str, float]] = field(default_factory=dict)
     depth_maps: list[dict[str, Any]] = field(default_factory=list)
     depth_skipped: list[dict[str, Any]] = field(default_factory=list)
+    depth_not_made: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -86,6 +87,7 @@ class RunSummary:
             ],
             "depth_maps": self.depth_maps,
             "depth_skipped": self.depth_skipped,
+            "depth_not_made": self.depth_not_made,
             "timings": self.timings,
             "cluster_timings": self.cluster_timings,
             "products": self.products,

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from ..depth import load_depth
+from ..errors import ZedmapError
 from ..georef import Similarity
 from ..model import (
     CloudChunks,
@@ -38,8 +39,8 @@ from ..model import (
     WindowResult,
     cloud_chunks,
 )
-from .cameras import footprints, frame_status, local_poses
-from .dsm import DSM_NODATA, IsolatedPoints, MaxRaster, build_grid, choose_cell, dsm_rasters, working_gsd
+from .cameras import footprints, frame_status, local_poses, window_cameras
+from .dsm import DSM_NODATA, IsolatedPoints, MaxRaster, build_grid, choose_cell, dsm_rasters, fill_gaps, working_gsd
 from .grid import Grid
 from .ortho import LocalView, OrthoParams, true_ortho
 from .visibility import SampleClaims, visibility_filter
@@ -168,6 +169,24 @@ def _add_stats(total: dict[str, Any] | None, part: dict[str, Any]) -> dict[str, 
     return out
 
 
+def seen_coverage(
+    dsm: Raster, windows: list[WindowResult], frames: dict[int, Frame], georef: Similarity,
+    local_frame: LocalFrame, warn: Callable[[str], None] = lambda m: None,
+) -> dict[str, Any]:
+    """The fraction of the ground two or more frames see that ``dsm`` covers
+    (:func:`zedmap_gis.metrics.coverage.seen_ground_coverage`), from the solved poses
+    (GNSS-only poses of failed windows left out) and refined cameras, in the CRS."""
+    from ..metrics.coverage import seen_ground_coverage
+    from ..model import Pose
+
+    poses = {i: Pose(p.R, local_frame.to_crs(p.C)) for i, p in local_poses(windows, georef, False).items()}
+    try:
+        return seen_ground_coverage(poses, window_cameras(frames, windows), dsm)
+    except ZedmapError as exc:
+        warn(f"coverage of the ground two or more frames see not computed: {exc}")
+        return {"status": "error", "message": str(exc)}
+
+
 def build_products(
     cloud: PointCloud | CloudChunks,
     georef: Similarity | None,
@@ -196,7 +215,9 @@ def build_products(
     0 = about twice the working GSD). Returns :class:`Products` with the
     cloud and poses in the local frame, rasters on a CRS grid, and
     ``report`` entries (``dsm``, ``ortho``, ``fusion``, ``georef``,
-    ``frames``, ``depth_maps``, ``project_frame``) for the report writer.
+    ``frames``, ``depth_maps``, ``project_frame``, ``coverage``: the fraction of
+    the ground two or more solved frames see that the DSM covers,
+    :func:`seen_coverage`) for the report writer.
     """
     t0 = time.perf_counter()
     georef = georef if georef is not None else Similarity()
@@ -291,6 +312,7 @@ def build_products(
         fusion["points"] = len(kept)
         H, count = raster.result()
         del raster
+        filled = fill_gaps(H, grid.cell, float(getattr(getattr(config, "products", None), "dsm_fill_m", 0.0)))
         products.dsm, products.dsm_count = dsm_rasters(H, count, grid, crs, tags)
         valid = np.isfinite(H)
         H_local = H - float(local_frame.origin[2])
@@ -310,8 +332,11 @@ def build_products(
             "points_dropped_isolated": dropped,
             "cloud_chunks": kept.chunk_count,
             "count_max": int(count.max()) if count.size else 0,
-            "definition": "maximum fused elevation per cell (CRS height, m); nodata where no point",
+            "filled_cells": int(filled.sum()),
+            "definition": "maximum fused elevation per cell (CRS height, m); gaps up to products.dsm_fill_m "
+                          "interpolated (their dsm_count is 0); nodata elsewhere without a point",
         }
+        report["coverage"] = seen_coverage(products.dsm, windows, frames, georef, local_frame, warn)
         # True ortho on the same grid.
         if summaries:
             rgba, ostats = true_ortho(H_local, grid, local_frame.origin, views, ortho_params)
@@ -328,6 +353,7 @@ def build_products(
         warn("the fused cloud is empty: no DSM and no ortho")
         report["dsm"] = {"status": "empty cloud"}
         report["ortho"] = {"status": "empty cloud"}
+        report["coverage"] = {"status": "empty cloud", "fraction": 0.0}
 
     fps, fp_src = footprints(frames, poses, clusters, ground_z_local)
     products.footprints = fps
@@ -347,5 +373,6 @@ def build_products(
     products.report = report
     log("products_built", points=len(kept),
         dsm_cells=report["dsm"].get("valid_cells"), cell_m=report["dsm"].get("cell_m"),
-        ortho_coverage=report["ortho"].get("coverage_of_dsm"), seconds=report["products_seconds"])
+        ortho_coverage=report["ortho"].get("coverage_of_dsm"), seen_coverage=report["coverage"].get("fraction"),
+        seconds=report["products_seconds"])
     return products

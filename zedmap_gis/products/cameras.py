@@ -4,7 +4,8 @@ Status of a frame (``cameras.geojson``):
 
 * ``"anchor"``: adjusted in a bundle-adjustment window, then held fixed as a
   pose anchor of a later window;
-* ``"window"``: adjusted in a window (never an anchor);
+* ``"window"``: adjusted in a window (never an anchor), or the frame a window without
+  GNSS held fixed to set its gauge;
 * ``"fallback"``: its window failed; the pose comes from GNSS/metadata only;
 * ``"localized"``: in a cluster but outside its bundle-adjustment window;
   posed by PnP on the window's tie-points (``bundle.localize_members``);
@@ -44,7 +45,7 @@ def frame_status(frames: dict[int, Frame], windows: list[WindowResult], clusters
     for i in frames:
         if i in anchors and i in adjusted:
             status[i] = "anchor"
-        elif i in adjusted:
+        elif i in adjusted or i in anchors:  # held fixed only: the gauge frame of a window without GNSS
             status[i] = "window"
         elif i in localized:
             status[i] = "localized"
@@ -105,24 +106,13 @@ def window_cameras(frames: dict[int, Frame], windows: list[WindowResult]) -> dic
     return cams
 
 
-def _border_pixels(camera: CameraModel, per_side: int = 4) -> np.ndarray:
-    w, h = camera.width - 1.0, camera.height - 1.0
-    t = np.linspace(0.0, 1.0, per_side, endpoint=False)
-    return np.concatenate([
-        np.column_stack([t * w, np.zeros_like(t)]),
-        np.column_stack([np.full_like(t, w), t * h]),
-        np.column_stack([w - t * w, np.full_like(t, h)]),
-        np.column_stack([np.zeros_like(t), h - t * h]),
-    ])
-
-
 def pose_footprint(pose: Pose, camera: CameraModel, ground_z: float, max_range: float = 1e4) -> Polygon | None:
     """Polygon where the image border's rays (local frame) meet the plane ``z = ground_z``.
 
     ``None`` when a border ray misses the plane (camera looking above the
     horizon, or below the plane) or meets it beyond ``max_range`` metres.
     """
-    rays_cam = camera.pixel_rays(_border_pixels(camera))
+    rays_cam = camera.pixel_rays(camera.border_pixels(4))
     rays = rays_cam @ np.asarray(pose.R)  # camera -> world directions
     C = np.asarray(pose.C, dtype=float)
     dz = rays[:, 2]

@@ -152,6 +152,37 @@ def build_grid(points_crs: np.ndarray, cell: float, warn: Callable[[str], None] 
     return grid
 
 
+def fill_gaps(H: np.ndarray, cell: float, fill_m: float) -> np.ndarray:
+    """``H`` with its enclosed gaps filled; returns the mask of the filled cells.
+
+    A gap is a nodata cell that a morphological closing of the valid cells with a
+    disc of radius ``fill_m`` metres covers (holes and notches up to about twice that
+    wide: low-texture roofs, water, shadows that stereo leaves empty), so the
+    mapped area's outer border does not grow. Its height is interpolated from the
+    surrounding cells by GDAL's inverse-distance fill (``rasterio.fill.fillnodata``).
+    ``H`` (rows, cols) metres with NaN for nodata, changed in place.
+    """
+    from rasterio.fill import fillnodata
+    from scipy import ndimage
+
+    valid = np.isfinite(H)
+    r = int(round(fill_m / cell)) if cell > 0 else 0
+    if r < 1 or valid.all() or not valid.any():
+        return np.zeros_like(valid)
+    # Closing = dilation then erosion by the disc, both from Euclidean distance transforms
+    # (linear in the cells, whatever the radius); the pad keeps the grid's border uneaten.
+    grown = ndimage.distance_transform_edt(~np.pad(valid, r + 1)) <= r
+    closed = (ndimage.distance_transform_edt(grown) > r)[r + 1:-r - 1, r + 1:-r - 1]
+    gaps = closed & ~valid
+    if not gaps.any():
+        return gaps
+    filled = fillnodata(np.where(valid, H, 0.0).astype(np.float32), mask=valid.astype(np.uint8),
+                        max_search_distance=float(2 * r + 1))
+    gaps &= np.isfinite(filled)
+    H[gaps] = filled[gaps]
+    return gaps
+
+
 def dsm_rasters(
     H: np.ndarray, count: np.ndarray, grid: Grid, crs: str | None, tags: dict[str, str]
 ) -> tuple[Raster, Raster]:
@@ -160,7 +191,7 @@ def dsm_rasters(
     cnt = np.clip(count, 0, np.iinfo(np.uint16).max).astype(np.uint16)[None]
     dsm_tags = {**tags, "ZEDMAP_PRODUCT": "DSM: maximum fused elevation per cell (m)",
                 "ZEDMAP_CELL_M": f"{grid.cell:g}"}
-    count_tags = {**tags, "ZEDMAP_PRODUCT": "number of fused points per DSM cell (0 = not observed)",
+    count_tags = {**tags, "ZEDMAP_PRODUCT": "number of fused points per DSM cell (0 = not observed or gap filled)",
                   "ZEDMAP_CELL_M": f"{grid.cell:g}"}
     dsm = Raster(data=data, transform=grid.transform, crs=crs, nodata=DSM_NODATA,
                  band_names=("elevation",), tags=dsm_tags)

@@ -13,6 +13,7 @@ import numpy as np
 from ..georef.crs import GeoConverter, crs_string, resolve_crs
 from ..model import CameraModel, Pose
 from ..progress import Progress, silent
+from .fixedwing import plan_fixed_wing
 from .flight import (
     FrameState,
     finalize_flight,
@@ -21,10 +22,11 @@ from .flight import (
     make_camera,
     plan_flight,
 )
+from .image import finish_frame
 from .layout import generate_scene
 from .objects import Marker
 from .params import SimParams
-from .render import Renderer, cast_rays, finish_frame
+from .render import Renderer, cast_rays
 from .scene import Scene
 from .write import (
     geodetic,
@@ -45,7 +47,8 @@ class SimResult:
 
     Paths are absolute. ``poses`` are the true poses by frame name (CRS
     metres, world-to-camera ``R``); ``gnss`` the reported positions (CRS
-    metres) or ``None``; ``observations`` the marker sightings
+    metres) or ``None``; ``camera_json`` ``None`` when no camera file was
+    written; ``observations`` the marker sightings
     ``(marker id, frame name, u, v)`` in distorted pixels (OpenCV
     convention); ``gsd`` the nominal ground sample distance (m/pixel at
     the take-off elevation), ``cell`` the truth rasters' cell size (m).
@@ -56,7 +59,7 @@ class SimResult:
     images: list[Path]
     frame_names: list[str]
     gnss_csv: Path | None
-    camera_json: Path
+    camera_json: Path | None
     gcp_list: Path
     truth_dir: Path
     poses_json: Path
@@ -80,11 +83,12 @@ class SimResult:
 
 
 def scene_cell(params: SimParams) -> float:
-    """Cell size (m) of the height field and truth rasters: ``scene_resolution_m`` or GSD / 2
-    rounded down to half a millimetre."""
+    """Cell size (m) of the height field and truth rasters: ``scene_resolution_m``, or GSD / 2
+    (a fixed-wing's: 3/4 GSD) rounded down to half a millimetre."""
     if params.scene_resolution_m is not None:
         return float(params.scene_resolution_m)
-    return max(0.002, math.floor(params.gsd_m / 2.0 * 2000.0) / 2000.0)
+    share = 0.75 if params.is_fixed_wing else 0.5
+    return max(0.002, math.floor(params.gsd_m * share * 2000.0) / 2000.0)
 
 
 def marker_observations(
@@ -126,7 +130,8 @@ def simulate(
     """Simulate a flight and write it to ``out_dir`` (see :mod:`zedmap_gis.simulate`).
 
     Writes ``images/*.JPG``, ``gnss.csv`` (unless ``params.gnss`` is false),
-    ``camera.json``, ``gcp_list.txt`` and ``truth/`` (``poses.json``,
+    ``camera.json`` (unless ``params.write_camera_file`` is false),
+    ``gcp_list.txt`` and ``truth/`` (``poses.json``,
     ``dsm.tif``, ``ortho.tif``, ``depth/*.npy``, ``markers.csv``). The same
     parameters (seed included) give byte-identical files. ``keep_scene``
     keeps the generated world (about 10 bytes per cell) in the result.
@@ -156,9 +161,10 @@ def simulate(
 
     # Plan, then the world under it.
     t = time.perf_counter()
-    frames = plan_flight(p, camera, centre_xy, rng_flight)
-    drop = p.terrain_relief_m + 3.0 * p.position_jitter_m[1] + 1.0
-    xmin, ymin, xmax, ymax = footprint_bounds(frames, camera, drop)
+    plan = plan_fixed_wing if p.is_fixed_wing else plan_flight
+    frames = plan(p, camera, centre_xy, rng_flight)
+    drop = p.terrain_relief_m + p.relief_m + 3.0 * p.position_jitter_m[1] + 1.0
+    xmin, ymin, xmax, ymax = footprint_bounds(frames, camera, drop, p.view_limit)
     m = p.margin_m
     bounds = (xmin - m, ymin - m, xmax + m, ymax + m)
     inner = inner_box(frames, camera, p.altitude_m)
@@ -198,7 +204,8 @@ def simulate(
             t = time.perf_counter()
             latlon = geodetic(conv, f.gnss) if f.gnss is not None else None
             path = write_frame(images_dir / f.name, img, f, camera, latlon, p.jpeg_quality,
-                               exposure_s=gain / 1000.0)
+                               exposure_s=gain / 1000.0, style=p.exif_kind,
+                               focal_plane=p.focal_plane_exif)
             images.append(path)
             if p.write_depth:
                 dpath = depth_dir / (Path(f.name).stem + ".npy")
@@ -214,8 +221,9 @@ def simulate(
 
     # Side files and truth.
     t = time.perf_counter()
-    gnss_csv = write_gnss(out / "gnss.csv", frames, conv) if p.gnss else None
-    camera_json = write_camera(out / "camera.json", camera)
+    gnss_csv = write_gnss(out / "gnss.csv", frames, conv, heading=not p.is_fixed_wing) \
+        if p.gnss else None
+    camera_json = write_camera(out / "camera.json", camera) if p.write_camera_file else None
     observations = marker_observations(scene, frames, camera)
     gcp_list = write_gcp_list(out / "gcp_list.txt", crs_name, observations)
     markers_csv = write_markers(truth / "markers.csv", scene.markers)
@@ -259,7 +267,7 @@ def simulate(
 
 def _remove_stale(out: Path, p: SimParams, names: list[str]) -> None:
     """Delete files an earlier simulation into ``out`` wrote and this one will not rewrite
-    (frames and depth maps with this name prefix, a GNSS CSV, truth rasters)."""
+    (frames and depth maps with this name prefix, a GNSS CSV, a camera file, truth rasters)."""
     keep = set(names)
     stems = {Path(n).stem for n in names} if p.write_depth else set()
     for f in (out / "images").glob(f"{p.name_prefix}*.JPG"):
@@ -271,6 +279,8 @@ def _remove_stale(out: Path, p: SimParams, names: list[str]) -> None:
             if f.stem not in stems:
                 f.unlink()
     stale = [] if p.gnss else [out / "gnss.csv"]
+    if not p.write_camera_file:
+        stale.append(out / "camera.json")
     if not p.write_truth_rasters:
         stale += [out / "truth" / "dsm.tif", out / "truth" / "ortho.tif"]
     for f in stale:
@@ -293,8 +303,11 @@ def _poses_document(
         "conventions": (
             "C: camera centre in the CRS (easting, northing, up; m); R: world-to-camera rotation "
             "(OpenCV camera frame: x right, y down, z forward), X_cam = R (X - C); yaw/pitch/roll "
-            "as zedmap_gis.geometry.rotation_from_ypr (pitch -90 = nadir); depth maps: z-depth "
-            "(m) along the optical axis in the distorted pixel grid, NaN = nothing hit"
+            "as zedmap_gis.geometry.rotation_from_ypr (pitch -90 = nadir); body: a fixed-wing's "
+            "true airframe (heading, nose-up pitch, right-wing-down roll) in degrees, the camera "
+            "fixed to it; phase: strip or turn; depth maps: z-depth (m) along the optical axis in "
+            "the distorted pixel grid, NaN = nothing hit (with a far ground, rays beyond the "
+            "scene's grid hit the bare ground continued, which the true DSM does not hold)"
         ),
         "frames": [
             {
@@ -312,6 +325,8 @@ def _poses_document(
                 "flight": list(f.flight),
                 "relative_altitude": f.relative_altitude,
                 "velocity": f.velocity.tolist(),
+                "phase": f.phase,
+                "body": None if f.body is None else list(f.body),
                 "exposure_gain": f.extra.get("exposure_gain", 1.0),
                 "depth": f"depth/{Path(f.name).stem}.npy" if p.write_depth else None,
             }
@@ -325,6 +340,7 @@ def _poses_document(
             "buildings": [b.to_dict() for b in scene.buildings],
             "trees": len(scene.trees),
             "markers": [mk.to_dict() for mk in scene.markers],
+            "far_ground": scene.far is not None,
             **scene.info,
         },
         "params": p.to_dict(),

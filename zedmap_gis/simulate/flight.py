@@ -32,7 +32,10 @@ class FrameState:
     (3,) m/s; ``gnss`` (3,) the reported (noisy) position in CRS metres or
     ``None``; ``gimbal`` the reported (yaw, pitch, roll) of the gimbal,
     ``flight`` those of the aircraft body (degrees); ``relative_altitude`` the
-    true height of the camera above the take-off ground (m).
+    true height of the camera above the take-off ground (m); ``phase``
+    ``"strip"`` or ``"turn"`` (a fixed-wing's frames between strips ``strip`` and
+    ``strip + 1``); ``body`` the true (heading, pitch, roll) of a fixed-wing's
+    airframe, to which the camera is fixed (degrees; ``None`` for a multirotor).
     """
 
     index: int
@@ -50,6 +53,8 @@ class FrameState:
     flight: tuple[float, float, float] = (0.0, 0.0, 0.0)
     relative_altitude: float = 0.0
     extra: dict[str, float] = field(default_factory=dict)
+    phase: str = "strip"
+    body: tuple[float, float, float] | None = None
 
 
 def make_camera(params: SimParams) -> CameraModel:
@@ -72,6 +77,11 @@ def make_camera(params: SimParams) -> CameraModel:
         source="simulator",
         guessed=False,
     )
+
+
+def clipped_normal(rng: np.random.Generator, sigma: float) -> float:
+    """A normal deviate of ``sigma`` clipped at 3 sigma (the simulator's pose jitter)."""
+    return float(np.clip(rng.normal(0.0, 1.0), -3.0, 3.0) * sigma)
 
 
 def wrap180(a: float) -> float:
@@ -110,7 +120,7 @@ def plan_flight(
     sh, sv = p.position_jitter_m
 
     def jitter(sigma: float) -> float:
-        return float(np.clip(rng.normal(0.0, 1.0), -3.0, 3.0) * sigma)
+        return clipped_normal(rng, sigma)
 
     frames: list[FrameState] = []
     t = 0.0
@@ -167,14 +177,20 @@ def border_rays(camera: CameraModel, samples: int = 16) -> np.ndarray:
 
 
 def footprint_bounds(
-    frames: list[FrameState], camera: CameraModel, drop: float
+    frames: list[FrameState], camera: CameraModel, drop: float, view_limit_deg: float | None = None
 ) -> tuple[float, float, float, float]:
     """Bounding box (CRS m) of the frames' footprints on a plane ``drop`` m below the take-off
-    ground (``C[2]`` being heights above the take-off ground)."""
+    ground (``C[2]`` being heights above the take-off ground). With ``view_limit_deg``, rays
+    further off nadir are taken at that angle (banked frames see beyond the box)."""
     rays = border_rays(camera)
     pts = []
     for f in frames:
         d = rays @ f.R  # rows: R^T r
+        if view_limit_deg is not None:
+            horiz = np.hypot(d[:, 0], d[:, 1])
+            cap = np.tan(np.radians(view_limit_deg))
+            steep = np.maximum(-d[:, 2], horiz / cap)  # the descent at the limit, or the ray's own
+            d = np.column_stack([d[:, :2], -steep])
         d = d[d[:, 2] < -1e-6]
         s = (-drop - f.C[2]) / d[:, 2]
         pts.append(f.C[None, :2] + s[:, None] * d[:, :2])
@@ -192,7 +208,9 @@ def finalize_flight(
     frames: list[FrameState], takeoff_z: float, params: SimParams, rng: np.random.Generator
 ) -> None:
     """Make ``C`` absolute (take-off ground elevation ``takeoff_z``) and draw the reports:
-    GNSS fixes (noise and bias; none without GNSS), gimbal angles (IMU noise), body attitude."""
+    GNSS fixes (noise and bias; none without GNSS), gimbal angles (IMU noise), body attitude
+    (a fixed-wing's: its true airframe attitude with the IMU noise; the camera has no gimbal,
+    its "gimbal" angles are the camera's attitude with that noise)."""
     p = params
     sh, sv = p.gnss_sigma_m
     bias = np.asarray(p.gnss_bias_m, dtype=float)
@@ -208,6 +226,10 @@ def finalize_flight(
             float(f.pitch + imu[1]),
             float(f.roll + imu[2]),
         )
+        if f.body is not None:
+            bh, bp, br = f.body
+            f.flight = (wrap180(bh + imu[0]), float(bp + imu[1]), float(br + imu[2]))
+            continue
         heading = math.degrees(math.atan2(f.velocity[0], f.velocity[1]))
         f.flight = (wrap180(heading + body[0]), float(body[1]), float(body[2]))
 

@@ -1,12 +1,14 @@
 """The layout of the simulated world: :func:`generate_scene` and its steps.
 
-Rolling terrain, ground cover patches, roads with markings and a zebra
-crossing, a gravel path, fields with crop rows, a pond (flat, low texture),
-buildings with flat or gabled roofs, annexes, rooftop units and chimneys (one
-flat roof left uniform, low texture), trees (round and conical crowns), and
+Rolling terrain with its large-scale relief (:mod:`.terrain`), ground cover
+patches, roads with markings and a zebra crossing, a gravel path, fields with
+crop rows, a pond (flat, low texture), buildings with flat or gabled roofs,
+annexes, rooftop units and chimneys (one flat roof left uniform, low
+texture), trees (round and conical crowns), and
 high-contrast checker markers on the ground and on flat roofs. Every random
 draw comes from one ``numpy.random.Generator``, in a fixed order (the steps
-below run in sequence), so a seed gives the same world. Lengths in metres,
+below run in sequence), so a seed gives the same world (the large-scale
+relief alone draws from a generator of its own). Lengths in metres,
 coordinates in the CRS.
 """
 
@@ -15,7 +17,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -45,6 +46,7 @@ from .draw import (
 from .objects import Building, Marker, Tree
 from .params import SimParams
 from .scene import Scene
+from .terrain import make_terrain
 
 Box = tuple[float, float, float, float]
 #: A ground marker to paint: x, y, side (m), rotation (degrees).
@@ -105,7 +107,9 @@ def generate_scene(
         takeoff_xy = (inner[0], inner[1])
     seed = int(rng.integers(0, 2**31 - 1))
 
-    heights = _terrain(grid, p, rng)
+    # The relief draws from its own generator (seeded from the layout's first draw), so that
+    # the rest of the world is the same with and without it.
+    heights, terrain = make_terrain(grid, p, rng, inner, np.random.default_rng((seed, 24)))
     occ = Occupancy(grid)
     occ.add_disc(takeoff_xy[0], takeoff_xy[1], 6.0)
     cv = Canvas(grid, heights, _ground_cover(grid, seed), np.zeros(grid.shape, dtype=np.uint16),
@@ -152,6 +156,8 @@ def generate_scene(
             "road_angle_deg": road_angle,
             "uniform_roof": next((b.id for b in buildings if b.material == M.ROOF_UNIFORM), None),
         },
+        far=terrain.pack(grid, seed + 1) if p.view_limit is not None else None,
+        terrain=terrain,
     )
 
 
@@ -163,28 +169,6 @@ def _scene_grid(bounds: Box, cell: float) -> Grid:
     cols = int(math.ceil((xmax - x0) / cell))
     rows = int(math.ceil((y1 - ymin) / cell))
     return Grid(float(x0), float(y1), float(cell), rows, cols)
-
-
-def _terrain(grid: Grid, p: SimParams, rng: np.random.Generator) -> np.ndarray:
-    """Rolling terrain (rows, cols) float32: a sum of random sinusoids, cubic-upsampled."""
-    coarse = 2.0
-    wc = max(4, int(math.ceil(grid.cols * grid.cell / coarse)))
-    hc = max(4, int(math.ceil(grid.rows * grid.cell / coarse)))
-    sx = grid.cols * grid.cell / wc
-    sy = grid.rows * grid.cell / hc
-    xc = grid.x0 + (np.arange(wc) + 0.5) * sx
-    yc = grid.y1 - (np.arange(hc) + 0.5) * sy
-    X, Y = np.meshgrid(xc - xc.mean(), yc - yc.mean())
-    f = np.zeros_like(X)
-    for _ in range(10):
-        wl = math.exp(rng.uniform(math.log(35.0), math.log(400.0)))
-        th = rng.uniform(0, 2 * math.pi)
-        ph = rng.uniform(0, 2 * math.pi)
-        f += wl * np.cos(2 * math.pi / wl * (X * math.cos(th) + Y * math.sin(th)) + ph)
-    f -= f.min()
-    f /= max(f.max(), 1e-9)
-    z = (p.base_elevation_m + p.terrain_relief_m * (f - 0.5)).astype(np.float32)
-    return cv2.resize(z, (grid.cols, grid.rows), interpolation=cv2.INTER_CUBIC)
 
 
 def _ground_cover(grid: Grid, seed: int) -> np.ndarray:
@@ -295,6 +279,8 @@ def _pond(lay: _Layout) -> None:
             continue
         if m.sum() < 10:
             continue
+        if lay.p.relief_m > 0 and float(np.ptp(cv.heights[r0:r1, c0:c1][m])) > 1.5:
+            continue  # no pond on a slope (it would sit in a walled pit)
         level = float(cv.heights[r0:r1, c0:c1][m].min())
         oid = cv.new_obj(M.KIND_POND, px, py)
         cv.heights[r0:r1, c0:c1][m] = level

@@ -8,6 +8,8 @@ hits either the flat top of a column (texture from the albedo mip pyramid,
 level chosen from the pixel footprint) or its vertical side (a building wall
 with windows when the column is a building and the step is high, else the
 texture at that point). ``t`` along ``d = R^T (x, y, 1)`` is the z-depth.
+A scene with a far ground (``Scene.far``) continues the bare ground beyond
+the grid: a ray that leaves the grid descending hits it (kind ``FAR``).
 
 Grid units inside the kernels: ``gx = (x - x0) / cell`` (columns) and
 ``gy = (y1 - y) / cell`` (rows; ``x0`` the grid's west, ``y1`` its north
@@ -25,12 +27,14 @@ from numba import njit, prange
 from ..model import CameraModel, Pose
 from . import materials as M  # noqa: N812 - material constants read like enums
 from .scene import Scene
+from .terrain import far_colour, far_hit
 from .texture import LATTICE, fbm, hash01, lambert
 
 BLOCK = 16
 MISS = 0
 TOP = 1
 SIDE = 2
+FAR = 3
 SKY = (206.0, 214.0, 224.0)
 
 _ROOF_FLAT = M.ROOF_FLAT
@@ -301,7 +305,7 @@ def _wall(o, hx, hy, hz, objtab, cell, seed, sun, lat, out):
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _shade(t, kind, r, c, pr, pc, ox, oy, oz, dx, dy, dz, hgt, mat, obj, objtab, texels, meta,
-           palette, cell, seed, sun, lod, lat, out):
+           palette, cell, seed, sun, lod, lat, far, out):
     if kind == MISS:
         out[0] = SKY[0]
         out[1] = SKY[1]
@@ -310,6 +314,13 @@ def _shade(t, kind, r, c, pr, pc, ox, oy, oz, dx, dy, dz, hgt, mat, obj, objtab,
     gx = ox + t * dx
     gy = oy + t * dy
     hz = oz + t * dz
+    if kind == FAR:  # pixel footprint stretched by the incidence (at most 8 x)
+        hx = dx * cell
+        hy = dy * cell
+        stretch = min(8.0, math.sqrt(hx * hx + hy * hy + dz * dz) / max(abs(dz), 1e-9))
+        far_colour(far, gx * cell, -gy * cell, max(cell, t * lod * stretch), seed, palette, sun,
+                   lat, out)
+        return
     dim = 1.0
     if kind == SIDE:
         m = mat[r, c]
@@ -344,15 +355,18 @@ def _shade(t, kind, r, c, pr, pc, ox, oy, oz, dx, dy, dz, hgt, mat, obj, objtab,
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def render_kernel(hgt, bmax, B, mat, obj, objtab, texels, meta, palette, cell, seed, sun,
-                  rays, ss, centre_rays, Rt, ox, oy, oz, zmax, zmin, lod, lat, out_rgb, out_depth):
+                  rays, ss, centre_rays, Rt, ox, oy, oz, zmax, zmin, lod, lat, far, out_rgb,
+                  out_depth):
     """Render ``out_rgb`` (H, W, 3) float32 and ``out_depth`` (H, W) float32 (NaN = miss).
 
     ``rays`` (H*ss, W*ss, 3) camera-frame rays (z = 1) of the sub-samples,
     ``centre_rays`` (H, W, 3) those of the pixel centres (depth), ``Rt`` the
     camera-to-world rotation, (ox, oy) the camera centre in grid units and
-    ``oz`` in metres, ``lod`` the pixel footprint per metre of depth.
+    ``oz`` in metres, ``lod`` the pixel footprint per metre of depth, ``far``
+    the packed far ground (empty: none).
     """
     H, W = out_depth.shape
+    GH, GW = hgt.shape
     nsub = ss * ss
     inv = 1.0 / nsub
     nray = nsub if ss == 1 else nsub + 1  # with supersampling, one more ray: the depth's
@@ -381,9 +395,14 @@ def render_kernel(hgt, bmax, B, mat, obj, objtab, texels, meta, palette, cell, s
                 dy = -wy / cell
                 t, kind, r, c, _axis, pr, pc = _cast(hgt, bmax, B, ox, oy, oz, dx, dy, wz, zmax,
                                                      zmin)
+                if kind == MISS and far.shape[0] > 0:
+                    tf = far_hit(far, cell, GW, GH, ox, oy, oz, dx, dy, wz)
+                    if tf == tf:
+                        t = tf
+                        kind = FAR
                 if k < nsub:
                     _shade(t, kind, r, c, pr, pc, ox, oy, oz, dx, dy, wz, hgt, mat, obj, objtab,
-                           texels, meta, palette, cell, seed, sun, lod, lat, col)
+                           texels, meta, palette, cell, seed, sun, lod, lat, far, col)
                     ar += col[0]
                     ag += col[1]
                     ab += col[2]
@@ -396,13 +415,21 @@ def render_kernel(hgt, bmax, B, mat, obj, objtab, texels, meta, palette, cell, s
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def cast_kernel(hgt, bmax, B, origins, dirs, zmax, zmin, out_t, out_kind, out_cell):
-    """Cast N rays given in grid units (origins (N, 3), dirs (N, 3)); fill t, kind, (row, col)."""
+def cast_kernel(hgt, bmax, B, origins, dirs, zmax, zmin, far, cell, out_t, out_kind, out_cell):
+    """Cast N rays given in grid units (origins (N, 3), dirs (N, 3)); fill t, kind, (row, col)
+    ((-1, -1) off the grid); ``far`` the packed far ground (empty: none), ``cell`` metres."""
     n = origins.shape[0]
+    GH, GW = hgt.shape
     for i in prange(n):
         t, kind, r, c, _axis, _pr, _pc = _cast(hgt, bmax, B, origins[i, 0], origins[i, 1],
                                             origins[i, 2], dirs[i, 0], dirs[i, 1], dirs[i, 2],
                                             zmax, zmin)
+        if kind == MISS and far.shape[0] > 0:
+            tf = far_hit(far, cell, GW, GH, origins[i, 0], origins[i, 1], origins[i, 2],
+                         dirs[i, 0], dirs[i, 1], dirs[i, 2])
+            if tf == tf:
+                t = tf
+                kind = FAR
         out_t[i] = t
         out_kind[i] = kind
         out_cell[i, 0] = r
@@ -434,6 +461,7 @@ class Renderer:
         self.zmin, self.zmax = zmin, zmax
         self.centre_rays = camera_rays(camera, 1)
         self.rays = self.centre_rays if self.ss == 1 else camera_rays(camera, self.ss)
+        self.far = _far(scene)
 
     def render(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
         """Render one frame: (rgb (H, W, 3) float32 0..255, depth (H, W) float32 m, NaN = sky)."""
@@ -448,7 +476,8 @@ class Renderer:
             self.scene.objtab, self.texels, self.meta, M.PALETTE, float(g.cell),
             int(self.scene.seed % 1000003), np.asarray(self.scene.sun, dtype=np.float64),
             self.rays, self.ss, self.centre_rays, Rt, (C[0] - g.x0) / g.cell,
-            (g.y1 - C[1]) / g.cell, float(C[2]), self.zmax, self.zmin, lod, LATTICE, rgb, depth,
+            (g.y1 - C[1]) / g.cell, float(C[2]), self.zmax, self.zmin, lod, LATTICE, self.far, rgb,
+            depth,
         )
         return rgb, depth
 
@@ -490,7 +519,8 @@ def cast_rays(
 
     Returns ``(t, kind, points)``: the ray parameter of the first hit (NaN for a
     miss; the hit is ``origin + t * direction``), the hit kind (0 miss, 1 top
-    of a column, 2 side of a column, e.g. a wall) and the hit points (N, 3).
+    of a column, 2 side of a column, e.g. a wall, 3 the far ground beyond the
+    grid) and the hit points (N, 3).
     """
     g = scene.grid
     o = np.atleast_2d(np.asarray(origins, dtype=np.float64))
@@ -502,41 +532,14 @@ def cast_rays(
     kind = np.empty(n, dtype=np.int64)
     cells = np.empty((n, 2), dtype=np.int64)
     zmin, zmax = scene.z_range
-    cast_kernel(scene.heights, scene.block_max(), BLOCK, og, dg, zmax, zmin, t, kind, cells)
+    cast_kernel(scene.heights, scene.block_max(), BLOCK, og, dg, zmax, zmin, _far(scene),
+                float(g.cell), t, kind, cells)
     return t, kind, o + t[:, None] * d
 
 
-def finish_frame(
-    rgb: np.ndarray,
-    rng: np.random.Generator,
-    gain: float = 1.0,
-    blur_px: float = 0.0,
-    blur_dir: tuple[float, float] = (0.0, 1.0),
-    noise_sigma: float = 0.0,
-) -> np.ndarray:
-    """Exposure gain, linear motion blur (``blur_px`` long along image direction
-    ``blur_dir`` (du, dv)), sensor noise (8-bit sigma), then 8-bit RGB."""
-    img = rgb if gain == 1.0 else rgb * np.float32(gain)
-    if blur_px >= 1.0:
-        n = int(math.ceil(blur_px)) | 1
-        k = np.zeros((n, n), dtype=np.float32)
-        du, dv = blur_dir
-        norm = math.hypot(du, dv) or 1.0
-        du, dv = du / norm, dv / norm
-        c = (n - 1) / 2.0
-        for s in np.linspace(-blur_px / 2.0, blur_px / 2.0, 4 * n):
-            k[int(round(c + s * dv)), int(round(c + s * du))] += 1.0
-        k /= k.sum()
-        img = cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
-    if noise_sigma > 0:
-        out = rng.standard_normal(img.shape, dtype=np.float32)
-        out *= np.float32(noise_sigma)
-        out += img
-    else:
-        out = np.array(img, dtype=np.float32, copy=True)
-    out += np.float32(0.5)
-    np.clip(out, 0.0, 255.0, out=out)
-    return out.astype(np.uint8)
+def _far(scene: Scene) -> np.ndarray:
+    """The scene's packed far ground, or an empty array (none)."""
+    return np.zeros(0) if scene.far is None else np.ascontiguousarray(scene.far, dtype=np.float64)
 
 
 def warmup() -> float:

@@ -9,6 +9,8 @@ such columns too, so their walls are exactly vertical; a gabled roof is
 sampled at the cell centres. The true DSM (maximum height in each cell) is
 therefore exactly ``heights``, and the true ortho is the albedo of the
 column tops. :func:`~zedmap_gis.simulate.layout.generate_scene` builds it.
+With ``far`` set, rays leaving the grid hit the bare ground continued beyond
+it (:mod:`.terrain`); otherwise they miss (sky).
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ class Scene:
     sun: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     seed: int = 0
     info: dict[str, Any] = field(default_factory=dict)
+    far: np.ndarray | None = None  # packed ground function beyond the grid (terrain.TerrainField.pack)
+    terrain: Any = None  # the ground's terrain.TerrainField, when the layout made the scene
     _mips: Any = None
     _bmax: Any = None
     _zrange: Any = None

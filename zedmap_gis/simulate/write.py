@@ -3,7 +3,9 @@
 * frames: JPEG with EXIF (make/model, capture time with sub-seconds, focal
   length in mm and in 35 mm terms, GPS latitude/longitude/altitude) and a
   DJI-like XMP packet (``drone-dji:RelativeAltitude``, gimbal and flight
-  angles as attributes), read by :func:`zedmap_gis.frames.read_frame`;
+  angles as attributes), read by :func:`zedmap_gis.frames.read_frame`; or,
+  in the compact style (a fixed-wing's camera), the EXIF of a Canon compact:
+  focal length in mm, focal-plane resolution, GPS, no 35 mm value, no XMP;
 * ``gnss.csv`` (:func:`zedmap_gis.frames.gnss_csv.write_gnss_csv`) and
   ``camera.json`` (:func:`zedmap_gis.frames.intrinsics.write_camera_file`);
 * ground truth: ``truth/poses.json``, ``truth/dsm.tif`` and
@@ -39,6 +41,11 @@ _FAST_DEFLATE = {"LEVEL": "1"}
 
 MAKE = "ZEDMAP"
 MODEL = "SIMULATOR"
+#: The compact style's camera (as its EXIF spells it) and its sensor width (mm, the long side, as
+#: in OpenSfM's sensor database), the camera of the senseFly Swinglet CAM flight in shared/data/seneca.
+COMPACT_MAKE = "Canon"
+COMPACT_MODEL = "Canon PowerShot ELPH 300 HS"
+COMPACT_SENSOR_WIDTH_MM = 6.16
 
 # EXIF tags
 _MAKE, _MODEL, _ORIENTATION, _SOFTWARE, _DATETIME = 0x010F, 0x0110, 0x0112, 0x0131, 0x0132
@@ -46,11 +53,18 @@ _EXIF_IFD, _GPS_IFD = 0x8769, 0x8825
 _EXPOSURE_TIME, _DT_ORIGINAL, _DT_DIGITIZED = 0x829A, 0x9003, 0x9004
 _SUBSEC_ORIGINAL, _SUBSEC_DIGITIZED = 0x9291, 0x9292
 _FOCAL_LENGTH, _PIXEL_X, _PIXEL_Y, _FOCAL_35MM = 0x920A, 0xA002, 0xA003, 0xA405
+_FOCAL_PLANE_X, _FOCAL_PLANE_Y, _FOCAL_PLANE_UNIT = 0xA20E, 0xA20F, 0xA210
 
 
-def focal_mm(camera: CameraModel) -> float:
-    """EXIF focal length (mm) on the SIMULATOR's 6.17 mm-wide sensor: ``fx * 6.17 / long side``."""
-    return camera.fx * SENSOR_WIDTH_MM / max(camera.width, camera.height)
+def focal_mm(camera: CameraModel, sensor_width_mm: float = SENSOR_WIDTH_MM) -> float:
+    """EXIF focal length (mm) on a sensor ``sensor_width_mm`` wide (the long side; by default
+    the SIMULATOR's 6.17 mm): ``fx * sensor width / long side``."""
+    return camera.fx * sensor_width_mm / max(camera.width, camera.height)
+
+
+def focal_plane_resolution(camera: CameraModel, sensor_width_mm: float) -> float:
+    """EXIF FocalPlaneX/YResolution (pixels per inch, square pixels) of the sensor."""
+    return max(camera.width, camera.height) / (sensor_width_mm / 25.4)
 
 
 def focal_35mm(camera: CameraModel) -> float:
@@ -75,13 +89,21 @@ def exif_block(
     camera: CameraModel,
     latlon_alt: tuple[float, float, float] | None,
     exposure_s: float = 1.0 / 1000.0,
+    style: str = "dji",
+    focal_plane: bool = True,
 ) -> Image.Exif:
-    """EXIF of one frame; ``latlon_alt`` (WGS84 degrees, m above sea level) or ``None`` (no GPS)."""
+    """EXIF of one frame; ``latlon_alt`` (WGS84 degrees, m above sea level) or ``None`` (no GPS).
+
+    ``style`` ``"dji"``: the SIMULATOR camera, focal length in mm and in 35 mm terms;
+    ``"compact"``: :data:`COMPACT_MODEL`, focal length in mm and (with ``focal_plane``) the
+    focal-plane resolution in pixels per inch, no 35 mm value.
+    """
+    compact = style == "compact"
     ex = Image.Exif()
     stamp = frame.time.strftime("%Y:%m:%d %H:%M:%S")
     sub = f"{frame.time.microsecond:06d}"
-    ex[_MAKE] = MAKE
-    ex[_MODEL] = MODEL
+    ex[_MAKE] = COMPACT_MAKE if compact else MAKE
+    ex[_MODEL] = COMPACT_MODEL if compact else MODEL
     ex[_ORIENTATION] = 1
     ex[_SOFTWARE] = "zedmap_gis simulate"
     ex[_DATETIME] = stamp
@@ -91,8 +113,16 @@ def exif_block(
     e[_DT_DIGITIZED] = stamp
     e[_SUBSEC_ORIGINAL] = sub
     e[_SUBSEC_DIGITIZED] = sub
-    e[_FOCAL_LENGTH] = _rational(focal_mm(camera), 1_000_000)
-    e[_FOCAL_35MM] = int(round(focal_35mm(camera)))
+    if compact:
+        e[_FOCAL_LENGTH] = _rational(focal_mm(camera, COMPACT_SENSOR_WIDTH_MM), 1_000_000)
+        if focal_plane:
+            res = _rational(focal_plane_resolution(camera, COMPACT_SENSOR_WIDTH_MM), 1_000_000)
+            e[_FOCAL_PLANE_X] = res
+            e[_FOCAL_PLANE_Y] = res
+            e[_FOCAL_PLANE_UNIT] = 2  # inch
+    else:
+        e[_FOCAL_LENGTH] = _rational(focal_mm(camera), 1_000_000)
+        e[_FOCAL_35MM] = int(round(focal_35mm(camera)))
     e[_PIXEL_X] = int(camera.width)
     e[_PIXEL_Y] = int(camera.height)
     if latlon_alt is not None:
@@ -163,13 +193,18 @@ def write_frame(
     latlon_alt: tuple[float, float, float] | None,
     quality: int = 92,
     exposure_s: float = 1.0 / 1000.0,
+    style: str = "dji",
+    focal_plane: bool = True,
 ) -> Path:
-    """Write one frame (H, W, 3) uint8 RGB as a JPEG with EXIF and XMP (atomically)."""
-    exif = exif_block(frame, camera, latlon_alt, exposure_s)
-    xmp = xmp_packet(frame, latlon_alt[2] if latlon_alt is not None else None)
+    """Write one frame (H, W, 3) uint8 RGB as a JPEG with EXIF and, in the ``"dji"`` style,
+    XMP (atomically); see :func:`exif_block`."""
+    exif = exif_block(frame, camera, latlon_alt, exposure_s, style, focal_plane)
+    extra = {}
+    if style != "compact":
+        extra["xmp"] = xmp_packet(frame, latlon_alt[2] if latlon_alt is not None else None)
     buf = io.BytesIO()
     Image.fromarray(image, "RGB").save(
-        buf, "JPEG", quality=int(quality), exif=exif, xmp=xmp, subsampling=1, optimize=False
+        buf, "JPEG", quality=int(quality), exif=exif, subsampling=1, optimize=False, **extra
     )
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.getvalue())
@@ -182,14 +217,18 @@ def geodetic(conv: GeoConverter, xyz: np.ndarray) -> tuple[float, float, float]:
     return float(lat[0]), float(lon[0]), float(xyz[2])
 
 
-def write_gnss(path: Path, frames: Sequence[FrameState], conv: GeoConverter) -> Path:
-    """``gnss.csv``: the reported (noisy) fixes and the reported gimbal heading."""
+def write_gnss(
+    path: Path, frames: Sequence[FrameState], conv: GeoConverter, heading: bool = True
+) -> Path:
+    """``gnss.csv``: the reported (noisy) fixes and, with ``heading``, the reported gimbal
+    heading (a fixed-wing's camera has no gimbal: no yaw column values)."""
     fixes: dict[str, GnssFix] = {}
     for f in frames:
         if f.gnss is None:
             continue
         lat, lon, alt = geodetic(conv, f.gnss)
-        fixes[f.name] = GnssFix(lat=lat, lon=lon, altitude=alt, source="csv", yaw=f.gimbal[0])
+        fixes[f.name] = GnssFix(lat=lat, lon=lon, altitude=alt, source="csv",
+                                yaw=f.gimbal[0] if heading else None)
     with atomic_path(path) as tmp:
         write_gnss_csv(tmp, fixes)
     return path

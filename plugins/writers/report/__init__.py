@@ -4,8 +4,10 @@ Contents (both files): per-stage timings (``products.report["timings"]``),
 bundle-adjustment statistics per window and over the run, the reprojection
 residuals, the quality metrics of :mod:`zedmap_gis.metrics` computed from the
 products (paper Eq. 5 to 7 on the DSM always; marker separation errors,
-Eq. 4, when ``input.markers`` names a GCP list), the run's other report
-entries (georeferencing, fusion...), and, in the HTML, pictures made with
+Eq. 4, when ``input.markers`` names a GCP list), the fraction of the ground
+two or more frames see that the DSM covers (``coverage``,
+:mod:`zedmap_gis.metrics.coverage`), the run's other report entries
+(georeferencing, fusion...), and, in the HTML, pictures made with
 matplotlib's Agg backend and embedded as base64 PNGs: DSM hillshade, ortho
 preview, flight track with footprints, residual histogram and stage timings.
 

@@ -101,6 +101,21 @@ def _dsm_quality(d: dict[str, Any] | None) -> list[str]:
     return ["<p>No DSM in this run.</p>"]
 
 
+def _coverage(c: dict[str, Any] | None) -> list[str]:
+    if not c:
+        return []
+    if "fraction" not in c or "area_m2" not in c:
+        return [f"<p class='warn'>Coverage of the ground two or more frames see: {html.escape(_fmt(c))}</p>"]
+    return ["<h3>The ground two or more frames see</h3>", _table([
+        ("DSM coverage of it (%)", None if c["fraction"] is None else 100 * c["fraction"]),
+        ("ground two or more frames see (m²)", c["area_m2"]),
+        ("of it covered by valid DSM cells (m²)", c["covered_m2"]),
+        ("ground any frame sees (m²)", c.get("seen_m2")),
+        ("ground height of the footprints (m)", c.get("ground_z")),
+        ("frames / without a footprint", [c.get("frames"), c.get("frames_without_footprint")]),
+    ], ("metric", "value"))]
+
+
 def _markers(m: dict[str, Any]) -> list[str]:
     parts = ["<h3>Markers (paper Eq. 4)</h3>"]
     if "separations" not in m:
@@ -179,6 +194,7 @@ def render_html(report: dict[str, Any], figures: dict[str, str]) -> str:
     q = report["quality"]
     parts.append("<h2>Quality</h2>")
     parts += _dsm_quality(q.get("dsm"))
+    parts += _coverage(report.get("coverage"))
     parts += _markers(q.get("markers") or {})
     parts += _bundle(report["bundle_adjustment"], report["residuals"])
     parts += _timings(report.get("timings") or {})

@@ -172,13 +172,14 @@ def report_numbers(products: Products, residuals: np.ndarray, quality: dict[str,
                               "final": products.report.get("final_adjustment", {"status": "off"})},
         "residuals": residual_summary(residuals),
         "quality": quality,
+        "coverage": products.report.get("coverage"),
         "products": {
             "dsm": raster_info(products.dsm),
             "ortho": raster_info(products.ortho),
             "cloud_points": len(products.cloud) if products.cloud is not None else None,
             "cloud_info": getattr(products.cloud, "info", None) if products.cloud is not None else None,
         },
-        "run": {k: v for k, v in products.report.items() if k != "timings"},
+        "run": {k: v for k, v in products.report.items() if k not in ("timings", "coverage")},
     }
 
 
