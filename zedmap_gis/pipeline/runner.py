@@ -189,9 +189,11 @@ class Runner:
         if self.stop_after == "clusters":
             return
         # With middle-frame depth against its two window neighbours, the members' PnP poses
-        # are not needed for depth: they are found while the depth map is being made.
-        defer = (self.stop_after in ("depth", "all") and self.config.depth.frames == "middle"
-                 and self.config.depth.partners <= 2)
+        # are not needed for depth: they are found while the depth map is being made. The
+        # cover starts the middle's and the window frames' maps first, then adds members.
+        mode = self.config.depth.frames
+        defer = self.stop_after in ("depth", "all") and (
+            (mode == "middle" and self.config.depth.partners <= 2) or mode == "cover")
         self.timer.current = cluster.id
         try:
             result = self.solver.solve(cluster, self.frames, self.windows[-1] if self.windows else None,
@@ -215,6 +217,8 @@ class Runner:
                 self.solver.localize_pending()
             finally:
                 self.timer.current = None
+            if mode == "cover" and result.localized:
+                self.scheduler.submit(cluster, result, more=True)
 
     # ------------------------------------------------------------------
     def start_progress(self) -> None:

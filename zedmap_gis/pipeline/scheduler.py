@@ -108,14 +108,17 @@ class DepthScheduler:
         self._device: str | None = None  # resolved at the first request
 
     # ------------------------------------------------------------------
-    def submit(self, cluster: Cluster, result: WindowResult) -> None:
+    def submit(self, cluster: Cluster, result: WindowResult, more: bool = False) -> None:
         """Hand the cluster's depth maps to the executor: one task per frame of
-        :func:`zedmap_gis.depth.depth_frames` (``depth.frames``), then shed."""
+        :func:`zedmap_gis.depth.depth_frames` (``depth.frames``), then shed. ``more``: a
+        second call for the same cluster once its members are posed (``cover`` adds the
+        members that map new ground)."""
         if self.config.frames == "cover":
             # Oblique frames are left out of the cover, so that others map their ground.
             tilted = {f for f in cluster.frames if self._tilt(result, f) > self._tilt_limit()}
             which = depth_frames(cluster, result, "cover", self.cover, usable=lambda f: f not in tilted)
-            self._level_enough(cluster, result, [cluster.middle] if cluster.middle in tilted else [])
+            if not more:
+                self._level_enough(cluster, result, [cluster.middle] if cluster.middle in tilted else [])
         else:
             which = self._level_enough(cluster, result, depth_frames(cluster, result, self.config.frames))
         with self.counts.lock:
