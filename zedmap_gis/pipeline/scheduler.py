@@ -113,14 +113,21 @@ class DepthScheduler:
         :func:`zedmap_gis.depth.depth_frames` (``depth.frames``), then shed. ``more``: a
         second call for the same cluster once its members are posed (``cover`` adds the
         members that map new ground)."""
+        tilted = self._tilted(cluster, result)
         if self.config.frames == "cover":
             # Oblique frames are left out of the cover, so that others map their ground.
-            tilted = {f for f in cluster.frames if self._tilt(result, f) > self._tilt_limit()}
             which = depth_frames(cluster, result, "cover", self.cover, usable=lambda f: f not in tilted)
-            if not more:
-                self._level_enough(cluster, result, [cluster.middle] if cluster.middle in tilted else [])
+            left_out = [cluster.middle] if cluster.middle in tilted and not more else []
         else:
-            which = self._level_enough(cluster, result, depth_frames(cluster, result, self.config.frames))
+            chosen = depth_frames(cluster, result, self.config.frames)
+            which = [f for f in chosen if f not in tilted]
+            left_out = [f for f in chosen if f in tilted]
+        for f in left_out:
+            record = {"cluster": cluster.id, "frame": f,
+                      "reason": f"tilted {tilted[f]:.0f} degrees (limit {self.config.max_tilt_deg:g})"}
+            self.not_made.append(record)
+            self.log("depth_not_made", level="warning", **record,
+                     message=f"cluster {cluster.id}: frame {f} not mapped: {record['reason']}")
         with self.counts.lock:
             self.counts.submitted += len(which)
         if self.in_process:
@@ -136,30 +143,21 @@ class DepthScheduler:
         self.pending.extend((cluster, fut) for fut in futures)
         self.shed(cluster)
 
-    def _level_enough(self, cluster: Cluster, result: WindowResult, which: list[int]) -> list[int]:
-        """``which`` without the frames tilted more than ``depth.max_tilt_deg`` from straight
-        down (oblique frames in a turn: used for tie-points, not mapped)."""
-        limit = self._tilt_limit()
-        keep = []
-        for f in which:
-            tilt = self._tilt(result, f)
-            if tilt <= limit:
-                keep.append(f)
-                continue
-            record = {"cluster": cluster.id, "frame": f, "reason": f"tilted {tilt:.0f} degrees (limit {limit:g})"}
-            self.not_made.append(record)
-            self.log("depth_not_made", level="warning", **record,
-                     message=f"cluster {cluster.id}: frame {f} not mapped: {record['reason']}")
-        return keep
-
-    def _tilt_limit(self) -> float:
-        """``depth.max_tilt_deg`` (degrees), infinite when 0 (no limit)."""
-        return self.config.max_tilt_deg if self.config.max_tilt_deg > 0 else float("inf")
-
-    def _tilt(self, result: WindowResult, f: int) -> float:
-        """Frame ``f``'s optical axis off straight down in the georeferenced frame (degrees; 0 unposed)."""
-        pose = result.poses.get(f, result.localized.get(f))
-        return tilt_deg(self.georef().R @ pose.R[2]) if pose is not None else 0.0
+    def _tilted(self, cluster: Cluster, result: WindowResult) -> dict[int, float]:
+        """The posed frames of ``cluster`` whose optical axis lies more than ``depth.max_tilt_deg``
+        from straight down in the georeferenced frame (an oblique frame in a turn: used for
+        tie-points, not mapped), and their tilt (degrees); none when the limit is 0."""
+        limit = self.config.max_tilt_deg
+        if limit <= 0:
+            return {}
+        R = self.georef().R
+        out = {}
+        for f in dict.fromkeys([*cluster.frames, *cluster.window]):
+            pose = result.poses.get(f, result.localized.get(f))
+            tilt = tilt_deg(R @ pose.R[2]) if pose is not None else 0.0
+            if tilt > limit:
+                out[f] = tilt
+        return out
 
     def request(self, cluster: Cluster, result: WindowResult, frame: int | None = None) -> DepthRequest:
         """The depth request of one frame of ``cluster`` (the middle by default)."""

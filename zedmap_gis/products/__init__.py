@@ -103,6 +103,11 @@ def local_view(depth: DepthMap, georef: Similarity) -> LocalView:
     )
 
 
+def _config_fill(config: Any) -> float:
+    """``products.dsm_fill_m`` of a run config (0 = no gap filling, also without a config)."""
+    return float(getattr(getattr(config, "products", None), "dsm_fill_m", 0.0) or 0.0)
+
+
 def _config_cell(config: Any) -> float:
     """The requested DSM cell: ``products.dsm_cell`` (metres; 0 = auto)."""
     return float(getattr(getattr(config, "products", None), "dsm_cell", 0.0) or 0.0)
@@ -312,7 +317,7 @@ def build_products(
         fusion["points"] = len(kept)
         H, count = raster.result()
         del raster
-        filled = fill_gaps(H, grid.cell, float(getattr(getattr(config, "products", None), "dsm_fill_m", 0.0)))
+        filled = fill_gaps(H, grid.cell, _config_fill(config))
         products.dsm, products.dsm_count = dsm_rasters(H, count, grid, crs, tags)
         valid = np.isfinite(H)
         H_local = H - float(local_frame.origin[2])
